@@ -20,6 +20,11 @@ in under a minute and 2 GB. The rows (phantom at the paper's size):
    of the whole liver against the US points.
 5. **large** — 50,000 × 50,000 as in row 1, ours only, in a fresh process so
    its peak resident memory is its own.
+6. **breath-holds** — the whole preoperative pipeline
+   (:func:`fusion.vessel_registration.register_vessels`: both segmentations,
+   5,000 points each, the robust multi-start with no initial guess) on the
+   phantom's US taken at each breath-hold, scored by the tumour-centroid TRE
+   against seed 003's 1.32 mm.
 
 ``--quick`` uses the small phantom and smaller sets.
 """
@@ -53,6 +58,9 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--large", type=int, help="points per set of the large row (0: skip it)")
     p.add_argument("--seed", type=int, default=3, help="phantom seed (3)")
     p.add_argument("--breath-hold", type=float, default=1.0, help="US breath hold, s (1)")
+    p.add_argument("--breath-holds", default="0,0.5,1,1.5,2",
+                   help="breath holds (s, comma-separated) of the pipeline rows; empty: skip "
+                   "them (0,0.5,1,1.5,2)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     p.add_argument("--out", help="JSON file or folder for the results")
     p.set_defaults(func=_run)
@@ -61,9 +69,14 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from calib.benchmarking import report
 
+    try:
+        holds = [float(v) for v in args.breath_holds.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--breath-holds: expected comma-separated seconds, got "
+                         f"{args.breath_holds!r}") from None
     rows, settings = run_cpd_benchmark(quick=args.quick, points=args.points, large=args.large,
                                        seed=args.seed, breath_hold_s=args.breath_hold,
-                                       threads=args.threads)
+                                       threads=args.threads, breath_holds=holds)
     report("cpd", rows, args.out, settings)
     return 0
 
@@ -190,6 +203,28 @@ def _large_row(us_points: np.ndarray, n: int, threads, rng) -> dict:
             "note": " then ".join(s["stage"] for s in res["stages"])}
 
 
+def _breath_hold_rows(seed: int, size: str, breath_holds, n: int, threads) -> list[dict]:
+    """Row 6: the whole pipeline, no initial guess, at each breath hold."""
+    from fusion.phantoms.abdomen import make_abdomen_case
+    from fusion.vessel_registration import landmark_tre, register_vessels
+
+    rows = []
+    for hold in breath_holds:
+        _say(f"pipeline at breath hold {hold:g} s: phantom, segmentation, points, CPD")
+        case = make_abdomen_case(seed, hold, size)
+        t = time.perf_counter()
+        reg = register_vessels(case.ct, case.us3d, points=n, seed=seed, threads=threads)
+        seconds = time.perf_counter() - t
+        tre = landmark_tre(reg.us3d_from_ct, case.landmarks_ct, case.landmarks_us3d)
+        rows.append({"case": f"pipeline: breath hold {hold:g} s, no init", "method": "torch",
+                     "points": f"{len(reg.us_points)}x{len(reg.ct_points)}",
+                     "seconds": seconds, "iterations": reg.cpd.iterations,
+                     "sigma2 mm²": reg.cpd.sigma2, "error mm": float(tre.mean()),
+                     "max error mm": float(tre.max()),
+                     "note": f"seed 003: 1.32 mm; CPD {reg.seconds['cpd']:.1f} s"})
+    return rows
+
+
 def _known_motion(points: np.ndarray, n: int, rng):
     """Two samples of ``n`` surface points; the second moved by a known rigid motion + noise.
 
@@ -214,8 +249,8 @@ def _known_motion(points: np.ndarray, n: int, rng):
 
 
 def run_cpd_benchmark(quick: bool = False, points: int | None = None, large: int | None = None,
-                      seed: int = 3, breath_hold_s: float = 1.0, threads: int | None = None
-                      ) -> tuple[list[dict], dict]:
+                      seed: int = 3, breath_hold_s: float = 1.0, threads: int | None = None,
+                      breath_holds=(0.0, 0.5, 1.0, 1.5, 2.0)) -> tuple[list[dict], dict]:
     """Rows of the benchmark (see the module docstring) and its settings."""
     import torch
 
@@ -277,6 +312,7 @@ def run_cpd_benchmark(quick: bool = False, points: int | None = None, large: int
         except ValueError as exc:
             rows.append({"case": "large", "method": "torch", "points": f"{n_large}x{n_large}",
                          "note": f"failed: {exc}"})
+    rows += _breath_hold_rows(seed, size, breath_holds, n, threads)
     settings = {
         "phantom": {"seed": seed, "breath_hold_s": breath_hold_s, "size": size,
                     "vessel_surface_vertices": {"ct": len(ct_all), "ct_in_us_field": len(ct_seen),
@@ -288,6 +324,9 @@ def run_cpd_benchmark(quick: bool = False, points: int | None = None, large: int
         "CT start": "truth composed with 3, -2.5, 3 degrees and (3, -3, 2.5) mm",
         "w": 0.1, "tolerance": "ours: 1e-9 relative change of the log-likelihood (at most 500 "
         "iterations); pycpd: the same number of iterations as ours, from the same start",
+        "breath-hold rows": "register_vessels on the CT and the US at that breath hold: "
+        "both segmentations, surface points, the multi-start with no initial guess; "
+        "seconds = the whole pipeline",
         "similarity start": "the rigid row's result, sigma² four times its final one",
         "pycpd_fixed_scale": "scale update disabled, exact sigma² update (its own diverges)",
         "torch_threads": threads if threads else "per run: fusion.cpd.default_threads() (torch's "

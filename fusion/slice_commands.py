@@ -164,7 +164,7 @@ def read_named_transform(path: str, name: str) -> np.ndarray:
 # --------------------------------------------------------------------------- register
 
 
-def _overlay(path: str, pixels, fan, before, after) -> None:
+def overlay_figure(path, pixels, fan, before, after) -> None:
     """PNG: the 2D image beside the initial and the registered slice (seed 003 Fig. 9)."""
     import matplotlib
 
@@ -229,7 +229,7 @@ def _register_slice(args: argparse.Namespace) -> int:
         level = slicing.volume_level(volume, args.device)
         before, _ = slicing.cut_slice(level, result.params_init, pixels.shape, sp)
         after, _ = slicing.cut_slice(level, result.params, pixels.shape, sp)
-        _overlay(args.overlay, np.asarray(pixels, float), mask, before, after)
+        overlay_figure(args.overlay, np.asarray(pixels, float), mask, before, after)
     if args.out:
         with atomic_write(args.out) as f:
             f.write(text)

@@ -37,7 +37,8 @@ from calib import transforms as tf
 from fusion import slicing
 from fusion.phantoms import abdomen
 
-__all__ = ["SlicePair", "probe_pose_params", "make_slice_pairs", "make_synthetic_pair"]
+__all__ = ["SlicePair", "probe_pose_params", "image_fan", "make_slice_pairs",
+           "make_synthetic_pair"]
 
 PAPER_IMAGE = {"shape": (500, 600), "spacing": 0.25}  # rows, cols; seed 003 §V-B
 FAN_APEX_MM = 40.0  # apex of the convex fan above the image top (probe radius)
@@ -77,7 +78,8 @@ def probe_pose_params(rng: np.random.Generator, volume: sitk.Image, image_width_
     return np.concatenate([angles, top_centre - r @ face])
 
 
-def _fan(shape, spacing: float) -> np.ndarray:
+def image_fan(shape, spacing: float) -> np.ndarray:
+    """The convex probe's fan on a (rows, cols) image of square pixels ``spacing`` mm."""
     rows, cols = shape
     apex_px = FAN_APEX_MM / spacing
     return slicing.fan_mask(shape, ((cols - 1) / 2.0, -apex_px),
@@ -112,7 +114,7 @@ def make_slice_pairs(seed: int, poses: int = 3, size: str = "paper",
     source = slicing.volume_level(src.us3d, device)
     rng = np.random.default_rng([int(seed), 6, int(round(t_ref * 1000))])
     width = (shape[1] - 1) * spacing
-    fan = _fan(shape, spacing)
+    fan = image_fan(shape, spacing)
     pairs = []
     for k in range(int(poses)):
         params = probe_pose_params(rng, ref.us3d, width, max_tilt)

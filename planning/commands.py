@@ -18,10 +18,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     names.required = True
     calib_cli.add_benchmarks(names)
     fusion_cli.add_benchmarks(names)
-    demo = sub.add_parser("demo", help="run every existing stage on the built-in synthetic case",
-                          description="Run every stage that exists on the built-in synthetic "
-                          "case and print what each achieved against its ground truth.")
+    from planning import puncture
+
+    puncture.add_benchmarks(names)
+    demo = sub.add_parser(
+        "demo", help="run the whole system on the built-in case against ground truth",
+        description="Run every stage on the built-in synthetic case: the geometry checks, then "
+        "seed 003's chain (probe, dual-arm and needle calibrations, 3D US-CT by vessel CPD, "
+        "2D US-3D US by MRF at a breath hold, the plan, the robot pose, simulated punctures). "
+        "Prints one table: each stage's result against ground truth and the paper's figure.")
     demo.add_argument("--seed", type=int, default=3, help="random seed of the case (default 3)")
+    demo.add_argument("--out", metavar="DIR", help="write volumes, transforms, plan, markups "
+                      "and figures into DIR")
+    demo.add_argument("--size", choices=("paper", "small"), default="paper",
+                      help="phantom resolution: paper (seed 003's voxels, default) or small "
+                      "(coarser, quicker; the slice registration is less reliable there)")
     demo.set_defaults(func=_demo)
     _add_plan(sub)
 
@@ -106,10 +117,17 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from planning.demo import format_results, run_demo
 
-    results = run_demo(seed=args.seed)
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} exists and is not a folder")
+    results = run_demo(seed=args.seed, out=out, size=args.size)
     print(format_results(results))
+    if out is not None:
+        print(f"wrote the outputs into {out}/")
     failed = [r.stage for r in results if not r.ok]
     if failed:
         print(f"usnav demo: {len(failed)} stage(s) missed their ground truth: {', '.join(failed)}")

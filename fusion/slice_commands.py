@@ -166,14 +166,14 @@ def read_named_transform(path: str, name: str) -> np.ndarray:
 
 def overlay_figure(path, pixels, fan, before, after) -> None:
     """PNG: the 2D image beside the initial and the registered slice (seed 003 Fig. 9)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A Figure of its own, not pyplot: no backend switch, no global state for callers
+    # (a notebook keeps showing its figures).
+    from matplotlib.figure import Figure
 
     from calib.io import atomic_path
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 4), dpi=100)
+    fig = Figure(figsize=(12, 4), dpi=100)
+    axes = fig.subplots(1, 3)
     vmax = float(np.percentile(pixels[fan], 99.5)) if fan.any() else 255.0
     for ax, (title, img) in zip(axes, (("2D US", np.where(fan, pixels, 0)),
                                        ("slice at the initial pose", before),
@@ -184,7 +184,6 @@ def overlay_figure(path, pixels, fan, before, after) -> None:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
-    plt.close(fig)
 
 
 def _register_slice(args: argparse.Namespace) -> int:

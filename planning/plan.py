@@ -138,10 +138,9 @@ def write_plan_json(path, plan: Plan) -> None:
 def plan_figure(path, ct: sitk.Image, plan: Plan, structures: list[tuple[str, sitk.Image]]
                 ) -> None:
     """Three orthogonal CT slices through the target with the path and the structures."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A Figure of its own, not pyplot: no backend switch, no global state for callers
+    # (a notebook keeps showing its figures).
+    from matplotlib.figure import Figure
 
     arr = sitk.GetArrayViewFromImage(ct)  # z, y, x
     spacing = np.asarray(ct.GetSpacing())
@@ -150,7 +149,8 @@ def plan_figure(path, ct: sitk.Image, plan: Plan, structures: list[tuple[str, si
     e_idx = physical_to_index(ct, plan.entry)[0]
     t_c = physical_to_index(ct, plan.target)[0]
     views = [("axial", 2, (0, 1)), ("coronal", 1, (0, 2)), ("sagittal", 0, (1, 2))]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.6))
+    fig = Figure(figsize=(13, 4.6))
+    axes = fig.subplots(1, 3)
     colours = ["tab:red", "tab:orange", "tab:purple", "tab:cyan", "tab:olive"]
     for ax, (title, fixed, (h, v)) in zip(axes, views, strict=True):
         sl = [slice(None)] * 3
@@ -177,7 +177,6 @@ def plan_figure(path, ct: sitk.Image, plan: Plan, structures: list[tuple[str, si
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
-    plt.close(fig)
 
 
 def ras_to_lps_point(point) -> np.ndarray:

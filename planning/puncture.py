@@ -531,16 +531,16 @@ def stage_rows(sim: PunctureSimulation) -> list[dict]:
 
 def puncture_figure(path, sim: PunctureSimulation) -> None:
     """Seed 003 Fig. 14: box plot of puncture errors per breath hold, Table III's means marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A Figure of its own, not pyplot: no backend switch, no global state for callers
+    # (a notebook keeps showing its figures).
+    from matplotlib.figure import Figure
 
     from calib.io._atomic import atomic_path
 
     holds = list(sim.settings.breath_holds)
     data = [[p["error_mm"] for p in sim.punctures if p["breath_hold_s"] == t] for t in holds]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig = Figure(figsize=(11, 4.2))
+    axes = fig.subplots(1, 2)
     ax = axes[0]
     ax.boxplot(data)
     ax.set_xticks(range(1, len(holds) + 1), [f"{t:g}" for t in holds])
@@ -561,7 +561,6 @@ def puncture_figure(path, sim: PunctureSimulation) -> None:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
 
 
 # ------------------------------------------------------------------ usnav bench puncture

@@ -354,13 +354,12 @@ def write_volume(path, image: sitk.Image) -> Path:
 
 
 def _report_figure(result: FemurResult, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A Figure of its own, not pyplot: no backend switch, no global state for callers
+    # (a notebook keeps showing its figures).
+    from matplotlib.figure import Figure
 
     p = result.preview
-    fig = plt.figure(figsize=(14, 8))
+    fig = Figure(figsize=(14, 8))
     ax = fig.add_subplot(2, 3, 1)
     ax.imshow(p["raw"], cmap="gray")
     ax.set_title(f"slice {p['index']} (reduced ×{result.reduce})")
@@ -390,7 +389,6 @@ def _report_figure(result: FemurResult, path: Path) -> None:
     fig.subplots_adjust(left=0.05, right=0.98, top=0.95, bottom=0.07, wspace=0.25, hspace=0.3)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=72, format="png")
-    plt.close(fig)
 
 
 def write_femur_outputs(result: FemurResult, mesh_path=None, volume_path=None, report_path=None,

@@ -219,14 +219,14 @@ def chain_stages(sim, out: Path | None = None) -> list[StageResult]:
     est = art["estimated_chain"]
     chain = FrameGraph({k: v for k, v in est.items() if k != "us2d_from_us3d"})
     chain.add("us2d_from_us3d", reg.us2d_from_us3d)
-    plan = make_plan(ref.ct, path["entry_ct"], path["target_ct"], masks, sim.settings.margin_mm,
-                     chain, body)
+    plan = make_plan(ref.ct, path["entry_ct"], path["target_ct"], art["structures"],
+                     sim.settings.margin_mm, chain, body)
     vessel = masks[0][1]
     zyx = np.argwhere(sitk.GetArrayViewFromImage(vessel) > 0)
     vessel_pts = index_to_physical(vessel, zyx[:, ::-1].astype(np.float64))
     through = vessel_pts[np.argmin(np.linalg.norm(vessel_pts - plan.target, axis=1))]
     try:
-        make_plan(ref.ct, plan.entry, through, masks, sim.settings.margin_mm)
+        make_plan(ref.ct, plan.entry, through, art["structures"], sim.settings.margin_mm)
         refused = ""
     except UnsafePathError as exc:
         refused = str(exc)

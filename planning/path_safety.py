@@ -135,7 +135,11 @@ def assess_path(entry, target, structures: list[Structure], body: sitk.Image | N
         closest[s.name] = samples[i]
     tissue = angle = None
     if body is not None:
-        inside = _sample(structure_from_mask(body, "body"), samples) <= 0.0
+        # Inside the body where the interpolated mask is at least one half: the skin at
+        # the voxels' boundary, without a distance map of the whole body per path.
+        arr = (sitk.GetArrayViewFromImage(body) > 0).astype(np.float32)
+        coords = physical_to_index(body, samples)[:, ::-1].T
+        inside = ndimage.map_coordinates(arr, coords, order=1, mode="constant") >= 0.5
         tissue = float(inside.mean() * length)
         angle = _skin_angle(body, p_e, (p_t - p_e) / length)
     return PathSafety(p_e, p_t, length, clearance, closest, tissue, angle)

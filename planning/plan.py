@@ -77,7 +77,8 @@ def _check_inside(ct: sitk.Image, point: np.ndarray, name: str) -> None:
                          "the CT")
 
 
-def make_plan(ct: sitk.Image, entry, target, structures: list[tuple[str, sitk.Image]],
+def make_plan(ct: sitk.Image, entry, target,
+              structures: list[tuple[str, sitk.Image] | Structure],
               margin_mm: float = 5.0, chain: FrameGraph | None = None,
               body: sitk.Image | None = None) -> Plan:
     """Assess and (with a chain) map a planned path; raises if it violates the margin."""
@@ -87,7 +88,10 @@ def make_plan(ct: sitk.Image, entry, target, structures: list[tuple[str, sitk.Im
     _check_inside(ct, p_t, "target")
     if np.linalg.norm(p_e - p_t) < 1e-3:
         raise ValueError("entry and target: they are the same point")
-    prepared: list[Structure] = [structure_from_mask(mask, name) for name, mask in structures]
+    # A Structure already carries its distance map: planning many paths builds it once.
+    prepared: list[Structure] = [item if isinstance(item, Structure)
+                                 else structure_from_mask(item[1], item[0])
+                                 for item in structures]
     if prepared:
         safety = check_path(assess_path(p_e, p_t, prepared, body=body), margin_mm)
     else:

@@ -259,7 +259,8 @@ def planning_masks(case) -> tuple[list[tuple[str, sitk.Image]], sitk.Image]:
     return structures, mask([v for k, v in LABELS.items() if k != "air"])
 
 
-def plan_paths(case, count: int, margin_mm: float = 5.0, seed: int = 0) -> list[dict]:
+def plan_paths(case, count: int, margin_mm: float = 5.0, seed: int = 0,
+               structures=None) -> list[dict]:
     """``count`` safe paths on the CT: tumour centroids the US sees, entries clear of structures.
 
     The planned entry is the skin straight anterior of the target (then
@@ -267,11 +268,14 @@ def plan_paths(case, count: int, margin_mm: float = 5.0, seed: int = 0) -> list[
     :func:`planning.path_safety.suggest_entries` picks the safest skin point
     within 30 mm of it. Tumours are used in turn; when there are fewer
     tumours than paths, a tumour's next-safest entry gives another path.
+    ``structures``: their :class:`~planning.path_safety.Structure` (distance
+    maps) when the caller has them already.
     """
     from planning.path_safety import structure_from_mask, suggest_entries
 
     masks, body = planning_masks(case)
-    structures = [structure_from_mask(m, name) for name, m in masks]
+    if structures is None:
+        structures = [structure_from_mask(m, name) for name, m in masks]
     size_mm = (np.array(case.us3d.GetSize()) - 1) * np.array(case.us3d.GetSpacing())
     lo = np.array(case.us3d.GetOrigin())
     # LPS: anterior is -y, the patient's right is -x.
@@ -348,7 +352,8 @@ class PunctureSimulation:
     :class:`~fusion.phantoms.abdomen.AbdomenCase`), ``vessels`` (the CPD result),
     ``estimated_chain`` / ``true_chain`` (eq. 8's links and ``pf_from_nt``, reference
     ``ib_from_if``), ``frames`` (per breath hold: the first 2D frame, its fan, the
-    registration result, the true ``us2d_from_us3d``), ``pyramid`` (the 3D US levels)."""
+    registration result, the true ``us2d_from_us3d``), ``pyramid`` (the 3D US levels),
+    ``structures`` (the CT's distance maps the paths were planned with)."""
 
     def to_dict(self) -> dict:
         return {"settings": asdict(self.settings), "punctures": self.punctures,
@@ -402,7 +407,10 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
 
     t0 = time.perf_counter()
     _say(progress, f"planning {settings.paths} paths on the CT (margin {settings.margin_mm:g} mm)")
-    paths = plan_paths(ref, settings.paths, settings.margin_mm, settings.seed)
+    from planning.path_safety import structure_from_mask
+
+    structures = [structure_from_mask(m, name) for name, m in planning_masks(ref)[0]]
+    paths = plan_paths(ref, settings.paths, settings.margin_mm, settings.seed, structures)
     seconds["planning"] = time.perf_counter() - t0
 
     # Frames of the setup: the 2D image is the central plane of the volume probe.
@@ -473,7 +481,8 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
     seconds["slice_registration"] = reg_seconds
     paths_doc = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in p.items()}
                  for p in paths]
-    artefacts = {"reference": ref, "vessels": vessels, "frames": frames, "pyramid": pyramid,
+    artefacts = {"reference": ref, "vessels": vessels, "structures": structures,
+                 "frames": frames, "pyramid": pyramid,
                  "estimated_chain": dict(cal.estimated, ib_from_if=ib_from_if,
                                          us3d_from_ct=vessels.us3d_from_ct),
                  "true_chain": dict(cal.true, ib_from_if=ib_from_if, us3d_from_ct=us3d_from_ct),

@@ -91,3 +91,16 @@ def test_bad_inputs(scene):
         assess_path([500, 0, 0], [0, 0, 0], [vessel])
     with pytest.raises(ValueError, match="mask has no voxels"):
         structure_from_mask(grid_image(np.zeros((4, 4, 4))), "aorta")
+
+
+def test_make_plan_takes_prepared_distance_maps_or_masks_alike(scene):
+    from planning.plan import make_plan
+
+    vessel, body = scene
+    mask = vessel.reference
+    entry, target = [10.0, 24.0, 5.0], [8.0, -10.0, 5.0]
+    from_mask = make_plan(body, entry, target, [("portal vein", mask)], margin_mm=5.0)
+    prepared = make_plan(body, entry, target, [vessel], margin_mm=5.0)
+    assert prepared.safety.clearance_mm == from_mask.safety.clearance_mm
+    with pytest.raises(UnsafePathError, match="portal vein"):
+        make_plan(body, [0.0, 24.0, 5.0], [0.0, -20.0, 5.0], [vessel], margin_mm=5.0)

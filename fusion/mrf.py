@@ -98,6 +98,7 @@ __all__ = [
     "brute_force_pairwise",
     "mrf_level",
     "refine_level",
+    "prepare_volume",
     "register_slice",
     "with_levels",
 ]
@@ -149,6 +150,7 @@ class SearchSettings:
     levels: tuple[LevelSettings, ...]
     min_overlap: float = slicing.MIN_OVERLAP
     pivot: str = "fan"
+    volume_axes: tuple[int, ...] = (0, 1, 2)  # volume axes the coarse levels reduce
 
     def check(self) -> SearchSettings:
         k = self.labels
@@ -167,6 +169,7 @@ class SearchSettings:
             raise ValueError(f"pivot: expected 'fan' or 'origin', got {self.pivot!r}")
         if not self.levels:
             raise ValueError("levels: a search needs at least one pyramid level")
+        slicing._check_axes(self.volume_axes)
         for i, lv in enumerate(self.levels):
             where = f"level {i + 1}"
             if not isinstance(lv.factor, int | np.integer) or lv.factor < 1:
@@ -211,6 +214,17 @@ def _settings(preset) -> SearchSettings:
     if preset not in PRESETS:
         raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
     return PRESETS[preset].check()
+
+
+def prepare_volume(volume: sitk.Image, preset="fast", device="auto") -> list:
+    """The 3D US pyramid ``preset`` searches on (its factors and 1, its ``volume_axes``).
+
+    Build it once per volume and pass it to :func:`register_slice` for every image.
+    """
+    settings = _settings(preset)
+    factors = sorted({lv.factor for lv in settings.levels} | {1}, reverse=True)
+    return slicing.volume_pyramid(slicing.check_volume(volume), tuple(factors), device,
+                                  axes=settings.volume_axes)
 
 
 def label_offsets(k: int, radii) -> np.ndarray:
@@ -642,9 +656,7 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
             raise ValueError(f"us3d: the prepared pyramid has factors {have}, the search needs "
                              f"{sorted(set(factors + (1,)))}")
     else:
-        slicing.check_volume(volume)
-        by_factor = {f: slicing.volume_level(slicing.downsample_volume(volume, f), device, f)
-                     for f in sorted(set(factors + (1,)))}
+        by_factor = {lv.factor: lv for lv in prepare_volume(volume, settings, device)}
     dev = next(iter(by_factor.values())).device
     levels_2d = {lv.factor: lv for lv in slicing.image_pyramid(pixels, sp, fan,
                                                                sorted(set(factors + (1,)),

@@ -383,8 +383,6 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
         if p not in mrf.PRESETS:
             raise ValueError(f"--presets: unknown preset {p!r} (have {sorted(mrf.PRESETS)})")
     say = progress or (lambda text: None)
-    factors = sorted({lv.factor for p in presets for lv in mrf.PRESETS[p].levels} | {1},
-                     reverse=True)
     records: list[dict] = []
     sim_seconds = pyramid_seconds = 0.0
     n_anatomies = math.ceil(pairs / 3)
@@ -400,9 +398,17 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
                                 breath_hold_s=0.5 * (a % 4), device=device)
         sim_seconds += time.perf_counter() - t0
         t0 = time.perf_counter()
-        pyramid = slicing.volume_pyramid(made[0].us3d, tuple(factors), device)
+        # One pyramid per distinct volume_axes, with every factor the presets need.
+        by_axes: dict = {}
+        for p in presets:
+            by_axes.setdefault(mrf.PRESETS[p].volume_axes, set()).update(
+                lv.factor for lv in mrf.PRESETS[p].levels)
+        built = {axes: slicing.volume_pyramid(made[0].us3d,
+                                              tuple(sorted(f | {1}, reverse=True)), device,
+                                              axes=axes) for axes, f in by_axes.items()}
+        pyramids = {p: built[mrf.PRESETS[p].volume_axes] for p in presets}
         pyramid_seconds += time.perf_counter() - t0
-        full = next(lv for lv in pyramid if lv.factor == 1)
+        full = next(lv for lv in pyramids[presets[0]] if lv.factor == 1)
         for pair in made:
             fan_idx = np.flatnonzero(pair.fan.reshape(-1))
             cols = pair.fan.shape[1]
@@ -417,7 +423,7 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
                 for preset in presets:
                     if preset == "paper" and len(records) not in paper_set:
                         continue
-                    res = mrf.register_slice(pyramid, pair.us2d, pair.spacing, init,
+                    res = mrf.register_slice(pyramids[preset], pair.us2d, pair.spacing, init,
                                              preset=preset, similarity=similarity,
                                              mask=pair.fan, seed=len(records), device=device)
                     rec[preset] = {

@@ -253,9 +253,20 @@ def volume_level(volume: sitk.Image, device="auto", factor: int = 1,
                        smoothing_mm=float(smoothing_mm))
 
 
-def _sigmas(spacing, factor: int, smoothing_mm: float) -> list[float]:
-    """Gaussian σ (mm) per axis: the anti-alias σ = f/3 voxels, or ``smoothing_mm`` if larger."""
-    return [max(factor / 3.0 * s if factor > 1 else 0.0, float(smoothing_mm)) for s in spacing]
+def _sigmas(spacing, factor: int, smoothing_mm: float, axes=(0, 1, 2)) -> list[float]:
+    """Gaussian σ (mm) per axis: the anti-alias σ = f/3 voxels, or ``smoothing_mm`` if larger.
+
+    Axes not in ``axes`` are neither smoothed nor subsampled (σ = 0).
+    """
+    return [max(factor / 3.0 * s if factor > 1 else 0.0, float(smoothing_mm)) if k in axes
+            else 0.0 for k, s in enumerate(spacing)]
+
+
+def _check_axes(axes) -> tuple[int, ...]:
+    out = tuple(sorted({int(a) for a in axes}))
+    if not out or any(a not in (0, 1, 2) for a in out) or len(out) != len(tuple(axes)):
+        raise ValueError(f"axes: expected distinct volume axes among 0, 1, 2, got {axes!r}")
+    return out
 
 
 def _check_level(factor, smoothing_mm) -> tuple[int, float]:
@@ -268,15 +279,20 @@ def _check_level(factor, smoothing_mm) -> tuple[int, float]:
     return f, sm
 
 
-def downsample_volume(volume: sitk.Image, factor: int, smoothing_mm: float = 0.0) -> sitk.Image:
+def downsample_volume(volume: sitk.Image, factor: int, smoothing_mm: float = 0.0,
+                      axes=(0, 1, 2)) -> sitk.Image:
     """Smooth (anti-alias σ = f/3 voxels, at least ``smoothing_mm``) and subsample by ``factor``.
 
     The physical frame is kept: coarse voxel 0 is centred on the fine voxels it averages.
+    Only the volume axes in ``axes`` are smoothed and subsampled; ``(0, 1)`` keeps
+    the elevation axis of a probe's volume (z) at full resolution, so a coarse
+    slice near the z = 0 plane is not a thick slab.
     """
     check_volume(volume)
     f, sm = _check_level(factor, smoothing_mm)
+    axes = _check_axes(axes)
     spacing = np.asarray(volume.GetSpacing())
-    sigmas = _sigmas(spacing, f, sm)
+    sigmas = _sigmas(spacing, f, sm, axes)
     if f == 1 and max(sigmas) == 0:
         return volume
     smooth = sitk.DiscreteGaussian(sitk.Cast(volume, sitk.sitkFloat32),
@@ -284,25 +300,27 @@ def downsample_volume(volume: sitk.Image, factor: int, smoothing_mm: float = 0.0
     if f == 1:
         return smooth
     size = np.asarray(volume.GetSize())
-    new_size = np.maximum(size // f, 2)
+    steps = np.array([f if k in axes else 1 for k in range(3)])
+    new_size = np.where(steps > 1, np.maximum(size // steps, 2), size)
     direction = np.asarray(volume.GetDirection()).reshape(3, 3)
-    new_origin = np.asarray(volume.GetOrigin()) + direction @ ((f - 1) / 2.0 * spacing)
+    new_origin = np.asarray(volume.GetOrigin()) + direction @ ((steps - 1) / 2.0 * spacing)
     return sitk.Resample(smooth, [int(n) for n in new_size], sitk.Transform(),
-                         sitk.sitkLinear, new_origin.tolist(), (f * spacing).tolist(),
+                         sitk.sitkLinear, new_origin.tolist(), (steps * spacing).tolist(),
                          volume.GetDirection(), 0.0, sitk.sitkFloat32)
 
 
 def volume_pyramid(volume: sitk.Image, factors=PYRAMID_FACTORS, device="auto",
-                   smoothing_mm=None) -> list[VolumeLevel]:
+                   smoothing_mm=None, axes=(0, 1, 2)) -> list[VolumeLevel]:
     """One :class:`VolumeLevel` per reduction factor (seed 003: 4, 2, 1).
 
-    ``smoothing_mm``: None (anti-alias only) or one σ (mm) per factor.
+    ``smoothing_mm``: None (anti-alias only) or one σ (mm) per factor;
+    ``axes``: the volume axes reduced (:func:`downsample_volume`).
     """
     check_volume(volume)
     sms = [0.0] * len(factors) if smoothing_mm is None else list(smoothing_mm)
     if len(sms) != len(factors):
         raise ValueError(f"smoothing_mm: expected {len(factors)} values, got {len(sms)}")
-    return [volume_level(downsample_volume(volume, f, sm), device, f, sm)
+    return [volume_level(downsample_volume(volume, f, sm, axes), device, f, sm)
             for f, sm in zip(factors, sms, strict=True)]
 
 

@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import SimpleITK as sitk
@@ -94,6 +94,7 @@ class PunctureSettings:
     paths: int = 5
     preset: str = "fast"
     similarity: str = "ncc"  # the speckle of the 2D frame is not the volume's: NCC copes better
+    volume_axes: tuple[int, ...] = (0, 1, 2)  # 3D US axes the coarse levels reduce
     max_motion: tuple[float, float] = (0.1, 20.0)  # prior: rad, mm (|a| = 19.5 mm)
     arm_repeatability_mm: float = 0.1
     insertion_repeatability_mm: float = 0.005
@@ -371,7 +372,7 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
                             progress: bool = True) -> PunctureSimulation:
     """Calibrate, register, plan and puncture (see the module docstring)."""
     from fusion import slicing
-    from fusion.mrf import PRESETS, register_slice
+    from fusion.mrf import PRESETS, prepare_volume, register_slice
     from fusion.phantoms.abdomen import BREATHING_PERIOD_S, make_abdomen_case
     from fusion.slice_pairs import PAPER_IMAGE, image_fan
     from fusion.vessel_registration import landmark_tre, register_vessels
@@ -418,8 +419,8 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
     if_from_us3d = cal.true["if_from_us2d"] @ us2d_from_us3d_0
     ib_from_if = IB_FROM_US3D @ tf.invert(if_from_us3d)
     us3d_from_ct = ref.us3d_from_ct
-    factors = sorted({lv.factor for lv in PRESETS[settings.preset].levels} | {1}, reverse=True)
-    pyramid = slicing.volume_pyramid(ref.us3d, factors)
+    search = replace(PRESETS[settings.preset], volume_axes=tuple(settings.volume_axes))
+    pyramid = prepare_volume(ref.us3d, search)
     source = slicing.volume_level(src.us3d)
     fan = image_fan(shape, spacing)
 
@@ -439,7 +440,7 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
             pixels = np.where(mask, np.clip(np.rint(noisy), 0, 255), 0).astype(np.uint8)
             t1 = time.perf_counter()
             reg = register_slice(pyramid, pixels, (spacing, spacing), init=us2d_from_us3d_0,
-                                 preset=settings.preset, mask=mask,
+                                 preset=search, mask=mask,
                                  max_motion=settings.max_motion, similarity=settings.similarity,
                                  seed=[settings.seed, k, int(round(t * 1000))])
             reg_seconds += time.perf_counter() - t1

@@ -31,7 +31,7 @@ import numpy as np
 import SimpleITK as sitk
 import torch
 
-from fusion import mrf, slicing
+from fusion import mrf
 
 __all__ = ["RegisterFn", "REGISTRATION_KEYS", "search_settings", "SliceRegistration"]
 
@@ -92,9 +92,7 @@ class SliceRegistration:
         self.max_cost = None if max_cost is None else float(max_cost)
         self.fan = None if fan is None else np.asarray(fan, dtype=bool)
         self.ignore_zero = bool(ignore_zero)
-        factors = sorted({lv.factor for lv in self.search.levels} | {1}, reverse=True)
-        self.pyramid = slicing.volume_pyramid(slicing.check_volume(volume), tuple(factors),
-                                              settings.get("device", "auto"))
+        self.pyramid = mrf.prepare_volume(volume, self.search, settings.get("device", "auto"))
 
     def _mask(self, pixels: np.ndarray):
         mask = self.fan

@@ -170,3 +170,21 @@ def test_bad_input_gets_clear_errors(pair):
         mrf.label_offsets(5, [0.1, 0.1, -0.1, 1, 1, 1])
     with pytest.raises(ValueError, match="preset"):
         mrf.register_slice(pair.us3d, pair.us2d, pair.spacing, pair.params, preset="slow")
+
+
+def test_prepare_volume_follows_the_preset_factors_and_axes():
+    from dataclasses import replace
+
+    from fusion.slice_pairs import make_synthetic_pair
+
+    pair = make_synthetic_pair(seed=1)
+    levels = mrf.prepare_volume(pair.us3d, "fast", "cpu")
+    assert sorted(lv.factor for lv in levels) == sorted(
+        {lv.factor for lv in mrf.PRESETS["fast"].levels} | {1})
+    in_plane = replace(mrf.PRESETS["fast"], volume_axes=(0, 1))
+    coarse = {lv.factor: lv for lv in mrf.prepare_volume(pair.us3d, in_plane, "cpu")}
+    assert coarse[8].spacing[2] == pytest.approx(pair.us3d.GetSpacing()[2])
+    assert coarse[8].spacing[0] == pytest.approx(8 * pair.us3d.GetSpacing()[0])
+    with pytest.raises(ValueError, match="axes"):
+        mrf.register_slice(pair.us3d, pair.us2d, pair.spacing,
+                           preset=replace(in_plane, volume_axes=(5,)))

@@ -143,3 +143,27 @@ def test_fan_mask_is_a_sector():
     assert fan[10, 60] and fan[90, 60]
     assert not fan[5, 0] and not fan[5, 119]  # outside the half-angle at the top corners
     assert not fan[99, 60] or np.hypot(0.5, 139.0) <= 140.0
+
+
+def test_downsampling_in_plane_only_keeps_the_elevation_axis(rng):
+    img = _volume(rng, size=(48, 40, 32), spacing=(0.5, 0.6, 1.0))
+    arr = sitk.GetArrayFromImage(img)
+    # Each elevation plane (constant z) a different constant: reducing x and y only
+    # must leave every plane's value as it was, exactly where it was.
+    planes = np.broadcast_to(np.arange(arr.shape[0], dtype=np.float32)[:, None, None] * 10.0,
+                             arr.shape).copy()
+    layered = sitk.GetImageFromArray(planes)
+    layered.CopyInformation(img)
+    coarse = slicing.downsample_volume(layered, 4, axes=(0, 1))
+    assert coarse.GetSize() == (12, 10, 32)
+    assert coarse.GetSpacing() == pytest.approx((2.0, 2.4, 1.0))
+    values = sitk.GetArrayFromImage(coarse)[:, 2:-2, 2:-2]
+    np.testing.assert_allclose(values, np.broadcast_to(planes[:, :1, :1], values.shape),
+                               atol=1e-3)
+    # The full reduction blurs the planes into each other.
+    blurred = sitk.GetArrayFromImage(slicing.downsample_volume(layered, 4))
+    assert blurred.shape == (8, 10, 12)
+    with pytest.raises(ValueError, match="axes"):
+        slicing.downsample_volume(layered, 2, axes=(0, 3))
+    with pytest.raises(ValueError, match="axes"):
+        slicing.downsample_volume(layered, 2, axes=())

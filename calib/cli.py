@@ -16,6 +16,14 @@ CALIBRATE_MODULES: list[str] = ["calib.tool_commands", "calib.probe_commands"]
 BENCHMARK_MODULES: list[str] = ["calib.calibration_bench", "calib.probe_commands"]
 
 
+def parse_numbers(text: str, flag: str) -> tuple[float, ...]:
+    """Comma-separated numbers of an option (``"0,0.5,1"``); empty items are skipped."""
+    try:
+        return tuple(float(v) for v in str(text).split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
+
+
 def add_commands(sub: argparse._SubParsersAction) -> None:
     """Register this layer's subcommands on the ``usnav`` parser."""
     info = sub.add_parser(

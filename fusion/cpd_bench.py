@@ -68,12 +68,9 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from calib.benchmarking import report
+    from calib.cli import parse_numbers
 
-    try:
-        holds = [float(v) for v in args.breath_holds.split(",") if v.strip()]
-    except ValueError:
-        raise ValueError(f"--breath-holds: expected comma-separated seconds, got "
-                         f"{args.breath_holds!r}") from None
+    holds = parse_numbers(args.breath_holds, "--breath-holds")
     rows, settings = run_cpd_benchmark(quick=args.quick, points=args.points, large=args.large,
                                        seed=args.seed, breath_hold_s=args.breath_hold,
                                        threads=args.threads, breath_holds=holds)

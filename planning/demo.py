@@ -168,7 +168,7 @@ def chain_stages(sim, out: Path | None = None) -> list[StageResult]:
     from planning.needle_pose import flange_from_needle_pose, map_plan, ur_pose, urscript_movel
     from planning.path_safety import UnsafePathError, index_to_physical
     from planning.plan import make_plan
-    from planning.puncture import TABLE_III, TABLE_III_MAX, planning_masks
+    from planning.puncture import TABLE_III, TABLE_III_MAX
 
     cal = sim.calibrations
     art = sim.artefacts
@@ -214,7 +214,7 @@ def chain_stages(sim, out: Path | None = None) -> list[StageResult]:
 
     # The plan on the CT, with the estimated chain: the first path.
     start = time.perf_counter()
-    masks, body = planning_masks(ref)
+    masks, body = art["masks"], art["body"]
     path = sim.paths[0]
     est = art["estimated_chain"]
     chain = FrameGraph({k: v for k, v in est.items() if k != "us2d_from_us3d"})
@@ -291,14 +291,12 @@ def _write_outputs(out: Path, sim, plan, masks, frame, chain: FrameGraph) -> Non
     write_abdomen_case(art["reference"], out / "phantom")
     reg = frame["registration"]
     spacing = float(sim.artefacts["spacing"])
-    image = sitk.GetImageFromArray(frame["pixels"])
-    image.SetSpacing((spacing, spacing))
-    with atomic_path(out / "us2d.mha") as tmp:
-        sitk.WriteImage(image, str(tmp), True)
-    fan = sitk.GetImageFromArray(frame["fan"].astype(np.uint8))
-    fan.SetSpacing((spacing, spacing))
-    with atomic_path(out / "us2d_fan.mha") as tmp:
-        sitk.WriteImage(fan, str(tmp), True)
+    for name, pixels in (("us2d.mha", frame["pixels"]),
+                         ("us2d_fan.mha", frame["fan"].astype(np.uint8))):
+        image = sitk.GetImageFromArray(pixels)
+        image.SetSpacing((spacing, spacing))
+        with atomic_path(out / name) as tmp:
+            sitk.WriteImage(image, str(tmp), True)
     links = {name: chain.get(*name.split("_from_")) for name in
              ("pb_from_ib", "ib_from_if", "if_from_us2d", "us2d_from_us3d", "us3d_from_ct")}
     links["pf_from_nt"] = art["estimated_chain"]["pf_from_nt"]

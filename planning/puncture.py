@@ -261,7 +261,7 @@ def planning_masks(case) -> tuple[list[tuple[str, sitk.Image]], sitk.Image]:
 
 
 def plan_paths(case, count: int, margin_mm: float = 5.0, seed: int = 0,
-               structures=None) -> list[dict]:
+               structures=None, body: sitk.Image | None = None) -> list[dict]:
     """``count`` safe paths on the CT: tumour centroids the US sees, entries clear of structures.
 
     The planned entry is the skin straight anterior of the target (then
@@ -269,13 +269,13 @@ def plan_paths(case, count: int, margin_mm: float = 5.0, seed: int = 0,
     :func:`planning.path_safety.suggest_entries` picks the safest skin point
     within 30 mm of it. Tumours are used in turn; when there are fewer
     tumours than paths, a tumour's next-safest entry gives another path.
-    ``structures``: their :class:`~planning.path_safety.Structure` (distance
-    maps) when the caller has them already.
+    ``structures`` (their :class:`~planning.path_safety.Structure` distance
+    maps) and ``body``: from :func:`planning_masks` when the caller has them.
     """
     from planning.path_safety import structure_from_mask, suggest_entries
 
-    masks, body = planning_masks(case)
-    if structures is None:
+    if structures is None or body is None:
+        masks, body = planning_masks(case)
         structures = [structure_from_mask(m, name) for name, m in masks]
     size_mm = (np.array(case.us3d.GetSize()) - 1) * np.array(case.us3d.GetSpacing())
     lo = np.array(case.us3d.GetOrigin())
@@ -354,7 +354,8 @@ class PunctureSimulation:
     ``estimated_chain`` / ``true_chain`` (eq. 8's links and ``pf_from_nt``, reference
     ``ib_from_if``), ``frames`` (per breath hold: the first 2D frame, its fan, the
     registration result, the true ``us2d_from_us3d``), ``pyramid`` (the 3D US levels),
-    ``structures`` (the CT's distance maps the paths were planned with)."""
+    ``structures``, ``masks``, ``body`` (the CT's distance maps, structure masks
+    and body mask the paths were planned with)."""
 
     def to_dict(self) -> dict:
         return {"settings": asdict(self.settings), "punctures": self.punctures,
@@ -410,8 +411,9 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
     _say(progress, f"planning {settings.paths} paths on the CT (margin {settings.margin_mm:g} mm)")
     from planning.path_safety import structure_from_mask
 
-    structures = [structure_from_mask(m, name) for name, m in planning_masks(ref)[0]]
-    paths = plan_paths(ref, settings.paths, settings.margin_mm, settings.seed, structures)
+    masks, body = planning_masks(ref)
+    structures = [structure_from_mask(m, name) for name, m in masks]
+    paths = plan_paths(ref, settings.paths, settings.margin_mm, settings.seed, structures, body)
     seconds["planning"] = time.perf_counter() - t0
 
     # Frames of the setup: the 2D image is the central plane of the volume probe.
@@ -483,6 +485,7 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
     paths_doc = [{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in p.items()}
                  for p in paths]
     artefacts = {"reference": ref, "vessels": vessels, "structures": structures,
+                 "masks": masks, "body": body,
                  "frames": frames, "pyramid": pyramid,
                  "estimated_chain": dict(cal.estimated, ib_from_if=ib_from_if,
                                          us3d_from_ct=vessels.us3d_from_ct),
@@ -601,17 +604,13 @@ def _bench(args) -> int:
     from pathlib import Path
 
     from calib.benchmarking import markdown_table, report
+    from calib.cli import parse_numbers
 
     options: dict = {"seed": args.seed, "preset": args.preset}
     if args.quick:
         options.update(size="small", breath_holds=(0.5, 2.0), paths=2)
     if args.breath_holds:
-        try:
-            options["breath_holds"] = tuple(float(v) for v in args.breath_holds.split(",")
-                                            if v.strip())
-        except ValueError:
-            raise ValueError(f"--breath-holds: expected comma-separated seconds, got "
-                             f"{args.breath_holds!r}") from None
+        options["breath_holds"] = parse_numbers(args.breath_holds, "--breath-holds")
     if args.paths is not None:
         options["paths"] = args.paths
     from fusion.mrf import PRESETS

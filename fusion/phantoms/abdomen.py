@@ -22,7 +22,9 @@ pair with its true transform, so this module makes one from a seed:
   distributed (J. W. Goodman, *Speckle Phenomena in Optics*, 2007; R. F.
   Wagner et al., IEEE Trans. Sonics Ultrason. 30(3), 1983); specular echoes
   from the axial impedance gradient (bright boundaries); anechoic vessel
-  lumens; frequency-dependent attenuation accumulated along each beam with a
+  lumens; a smooth ±10 % echogenicity texture fixed to the tissue (shared
+  by every acquisition of the anatomy, while the speckle is drawn anew);
+  frequency-dependent attenuation accumulated along each beam with a
   time-gain compensation that under-compensates (depth fall-off) and makes
   bone cast an acoustic shadow; log compression to 8 bits.
 - **Breathing**: the liver and everything in it translates by seed 003 eq. 7,
@@ -583,20 +585,70 @@ def _gaussian_gain(sigma_vox: float) -> float:
     return float(np.sqrt(np.sum(k * k)))
 
 
+TEXTURE_MODES = 96  # plane waves of the tissue echogenicity texture
+TEXTURE_WAVELENGTH_MM = (6.0, 24.0)
+TEXTURE_STD = 0.1  # ±10 % of the echogenicity
+
+
+def _texture_waves(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Wave vectors (M, 3) rad/mm and phases (M,) of one anatomy's tissue texture."""
+    rng = np.random.default_rng([int(seed), 7])
+    d = rng.standard_normal((TEXTURE_MODES, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    k = 2.0 * math.pi / rng.uniform(*TEXTURE_WAVELENGTH_MM, TEXTURE_MODES)
+    return d * k[:, None], rng.uniform(0.0, 2.0 * math.pi, TEXTURE_MODES)
+
+
+def _tissue_texture(seed: int, grid: _Grid, labels: np.ndarray, patient_from_grid: np.ndarray,
+                    ct_from_grid: np.ndarray) -> np.ndarray:
+    """Relative echogenicity texture (z, y, x) fixed to the tissue, not to the acquisition.
+
+    A sum of :data:`TEXTURE_MODES` random plane waves (std
+    :data:`TEXTURE_STD`, wavelengths :data:`TEXTURE_WAVELENGTH_MM`) in the
+    patient frame, read where each voxel's tissue is: the liver and its
+    contents through ``ct_from_grid`` (they move with breathing), everything
+    else through ``patient_from_grid``. Two acquisitions of one anatomy share
+    it wherever they image the same tissue, as real tissue heterogeneity is
+    shared, while their speckle is drawn anew. (Drawn per acquisition, this
+    smooth texture would be noise that survives every pyramid level and gives
+    the 2D US – 3D US similarity optima away from the truth.) Evaluated on a
+    grid 8× coarser per axis and interpolated linearly.
+    """
+    waves, phases = _texture_waves(seed)
+    coarse_shape = tuple(max(n // 8, 2) for n in labels.shape)  # (z, y, x)
+    idx = [np.linspace(0.0, grid.shape[2 - a] - 1.0, coarse_shape[a]) for a in range(3)]
+    zz, yy, xx = np.meshgrid(*idx, indexing="ij")
+    ijk = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
+    pts = np.asarray(grid.origin) + ijk * np.asarray(grid.spacing)  # grid mm (x, y, z)
+    amplitude = TEXTURE_STD * math.sqrt(2.0 / TEXTURE_MODES)
+    fields = []
+    for m in (patient_from_grid, ct_from_grid):
+        field = np.cos(tf.apply(m, pts) @ waves.T + phases[None]).sum(axis=1) * amplitude
+        out = field.reshape(coarse_shape).astype(np.float32)
+        for axis, (n, c) in enumerate(zip(labels.shape, coarse_shape, strict=True)):
+            # Linear interpolation from c to n samples spanning the same extent.
+            w = np.clip(1.0 - np.abs(np.linspace(0.0, c - 1.0, n)[:, None] - np.arange(c)[None]),
+                        0.0, None).astype(np.float32)
+            out = np.moveaxis(np.tensordot(w, out, axes=([1], [axis])), 0, axis)
+        fields.append(out)
+    liver = np.isin(labels, (LABELS["liver"], LABELS["tumour"], *VESSEL_LABELS))
+    return np.where(liver, fields[1], fields[0])
+
+
 def _simulate_us(labels: np.ndarray, grid: _Grid, tumour_echo_map: np.ndarray | None,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """B-mode (uint8) and envelope (float32) of a label volume (z, y, x); beam along +y."""
+                 rng: np.random.Generator,
+                 texture: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """B-mode (uint8) and envelope (float32) of a label volume (z, y, x); beam along +y.
+
+    ``texture``: relative echogenicity variation (z, y, x) fixed to the tissue
+    (:func:`_tissue_texture`); None = uniform regions.
+    """
     sx, sy, sz = grid.spacing
     echo = _table(US_ECHO)[labels]
     if tumour_echo_map is not None:
         echo = np.where(labels == LABELS["tumour"], tumour_echo_map, echo)
-    # Mild low-frequency tissue texture (±10 %), so regions are not perfectly uniform.
-    coarse = rng.standard_normal(tuple(max(n // 8, 2) for n in labels.shape)).astype(np.float32)
-    coarse = ndimage.gaussian_filter(coarse, 1.0)
-    coarse *= 0.1 / max(float(coarse.std()), 1e-6)
-    zoom = [n / c for n, c in zip(labels.shape, coarse.shape, strict=True)]
-    texture = ndimage.zoom(coarse, zoom, order=1, grid_mode=True, mode="nearest")
-    echo *= 1.0 + texture[: labels.shape[0], : labels.shape[1], : labels.shape[2]]
+    if texture is not None:
+        echo *= 1.0 + texture
 
     sig = [US_PSF_MM[2] / sz, US_PSF_MM[1] / sy, US_PSF_MM[0] / sx]  # (z, y, x) voxels
     gain = np.prod([_gaussian_gain(s) for s in sig])
@@ -746,7 +798,9 @@ def make_abdomen_case(seed: int = 3, breath_hold_s: float = 0.0, size: str = "sm
     patient_from_us = tf.invert(anatomy.us3d_from_patient)
     us_labels = _label_volume(us_grid, anatomy, patient_from_us, tf.invert(us3d_from_ct))
     tumour_map = _tumour_echo_map(us_labels, us_grid, anatomy, us3d_from_ct)
-    bmode, env = _simulate_us(us_labels, us_grid, tumour_map, us_rng)
+    texture = _tissue_texture(int(seed), us_grid, us_labels, patient_from_us,
+                              tf.invert(us3d_from_ct))
+    bmode, env = _simulate_us(us_labels, us_grid, tumour_map, us_rng, texture)
 
     landmarks_ct = anatomy.tumour_centres.copy()
     return AbdomenCase(

@@ -22,7 +22,7 @@ pair with its true transform, so this module makes one from a seed:
   distributed (J. W. Goodman, *Speckle Phenomena in Optics*, 2007; R. F.
   Wagner et al., IEEE Trans. Sonics Ultrason. 30(3), 1983); specular echoes
   from the axial impedance gradient (bright boundaries); anechoic vessel
-  lumens; a smooth ±10 % echogenicity texture fixed to the tissue (shared
+  lumens; a smooth echogenicity texture (a few %) fixed to the tissue (shared
   by every acquisition of the anatomy, while the speckle is drawn anew);
   frequency-dependent attenuation accumulated along each beam with a
   time-gain compensation that under-compensates (depth fall-off) and makes
@@ -587,7 +587,7 @@ def _gaussian_gain(sigma_vox: float) -> float:
 
 TEXTURE_MODES = 96  # plane waves of the tissue echogenicity texture
 TEXTURE_WAVELENGTH_MM = (6.0, 24.0)
-TEXTURE_STD = 0.1  # ±10 % of the echogenicity
+TEXTURE_STD = 0.1  # std of the texture field: ±10 % of the echogenicity
 
 
 def _texture_waves(seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -609,10 +609,11 @@ def _tissue_texture(seed: int, grid: _Grid, labels: np.ndarray, patient_from_gri
     contents through ``ct_from_grid`` (they move with breathing), everything
     else through ``patient_from_grid``. Two acquisitions of one anatomy share
     it wherever they image the same tissue, as real tissue heterogeneity is
-    shared, while their speckle is drawn anew. (Drawn per acquisition, this
+    shared, while their speckle is drawn anew. Read on the 8× coarser grid and
+    interpolated, the field's shortest waves are smoothed: across the liver
+    the voxels' texture varies by about 6 %. (Drawn per acquisition, this
     smooth texture would be noise that survives every pyramid level and gives
-    the 2D US – 3D US similarity optima away from the truth.) Evaluated on a
-    grid 8× coarser per axis and interpolated linearly.
+    the 2D US – 3D US similarity optima away from the truth.)
     """
     waves, phases = _texture_waves(seed)
     coarse_shape = tuple(max(n // 8, 2) for n in labels.shape)  # (z, y, x)

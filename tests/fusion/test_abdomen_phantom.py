@@ -167,3 +167,31 @@ def test_written_case_round_trips(case, tmp_path):
     vessels = sitk.ReadImage(str(files["us3d_vessels"]))
     assert sitk.GetArrayViewFromImage(vessels).sum() == np.isin(
         sitk.GetArrayViewFromImage(case.us3d_labels), ab.VESSEL_LABELS).sum()
+
+
+def _texture_of(c: ab.AbdomenCase) -> np.ndarray:
+    size = ab._check_size(c.size)
+    grid = ab._us_grid(size["us_shape"], size["us_spacing"])
+    return ab._tissue_texture(c.seed, grid, sitk.GetArrayFromImage(c.us3d_labels),
+                              tf.invert(c.us3d_from_patient), tf.invert(c.us3d_from_ct))
+
+
+def test_tissue_texture_is_shared_by_scans_of_the_anatomy_but_speckle_is_not(case):
+    """Two scans of the same liver position (one breathing period apart) share the texture."""
+    later = ab.make_abdomen_case(seed=3, breath_hold_s=1.0 + ab.BREATHING_PERIOD_S,
+                                 size="small")
+    tex = _texture_of(case)
+    assert np.array_equal(tex, _texture_of(later))
+    liver = sitk.GetArrayFromImage(case.us3d_labels) == L["liver"]
+    assert 0.3 * ab.TEXTURE_STD < tex[liver].std() < ab.TEXTURE_STD  # smoothed by the grid
+    # The speckle is drawn anew: what is left after removing the smooth part is unrelated...
+    a = sitk.GetArrayFromImage(case.us3d).astype(float)
+    b = sitk.GetArrayFromImage(later.us3d).astype(float)
+    inner = ndimage.binary_erosion(liver, iterations=6)
+    fine_a, fine_b = (v - ndimage.gaussian_filter(v, 1.0) for v in (a, b))
+    assert abs(np.corrcoef(fine_a[inner], fine_b[inner])[0, 1]) < 0.25  # shared: about 1
+    sa, sb = (ndimage.gaussian_filter(v, 4.0) for v in (a, b))
+    # ...while the smooth part, the liver's echo pattern, is the same in both.
+    assert np.corrcoef(sa[inner], sb[inner])[0, 1] > 0.8
+    other = ab.make_abdomen_case(seed=4, breath_hold_s=1.0, size="small")
+    assert not np.allclose(_texture_of(other), tex)

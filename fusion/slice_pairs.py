@@ -10,7 +10,7 @@ poses, with the true transform known. This module makes such pairs from
 - the **2D US** is cut, at 0.25 mm, from a second acquisition of the same
   phantom one breathing period later (``t + T``): the liver is where it was
   (seed 003 eq. 7 is periodic) but every speckle is drawn anew, so the image
-  shares anatomy and not noise with the volume. (Another breathing phase
+  shares anatomy (with the tissue's texture) and not noise with the volume. (Another breathing phase
   would move the liver while the phantom's body wall stays put, and no single
   rigid transform would be the truth.) The plane is a different probe pose
   each time: tilted by up to ``max_tilt`` about each axis and shifted within

@@ -500,12 +500,17 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
 
 def summary_rows(sim: PunctureSimulation) -> list[dict]:
     """One row per breath hold and one for all punctures, beside seed 003's Table III."""
+    from fusion.slice_commands import SUCCESS
+
     rows = []
     groups = [(t, [p for p in sim.punctures if p["breath_hold_s"] == t])
               for t in sim.settings.breath_holds]
     groups.append(("all", sim.punctures))
     for t, ps in groups:
         e = np.array([p["error_mm"] for p in ps])
+        rot = np.array([p["slice_rotation_error_rad"] for p in ps])
+        tra = np.array([p["slice_translation_error_mm"] for p in ps])
+        n_ok = int(np.sum((rot <= SUCCESS["rotation_rad"]) & (tra <= SUCCESS["translation_mm"])))
         rows.append({
             "breath hold (s)": t if t == "all" else f"{t:g}",
             "deviation": "" if t == "all" else f"{ps[0]['deviation']:.2f}a",
@@ -516,9 +521,10 @@ def summary_rows(sim: PunctureSimulation) -> list[dict]:
             TABLE_III.get(float(t), float("nan")),
             "without the 2D update, mean (mm)": float(np.mean(
                 [p["error_without_2d_update_mm"] for p in ps])),
-            "2D US–3D US error (rad / mm)":
-                f"{np.mean([p['slice_rotation_error_rad'] for p in ps]):.3f} / "
-                f"{np.mean([p['slice_translation_error_mm'] for p in ps]):.2f}",
+            "2D US–3D US error (rad / mm)": f"{rot.mean():.3f} / {tra.mean():.2f}",
+            "2D US–3D US max (rad / mm)": f"{rot.max():.3f} / {tra.max():.2f}",
+            # seed 003 §V-B's success: within 0.05 rad and 5 mm
+            "2D US–3D US success": f"{n_ok}/{len(ps)}",
             "s / 2D registration": float(np.mean([p["slice_seconds"] for p in ps])),
         })
     rows[-1]["seed 003 Table III max (mm)"] = TABLE_III_MAX

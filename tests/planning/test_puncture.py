@@ -104,14 +104,18 @@ def test_stage_and_summary_tables_use_every_puncture():
     punctures = [{"breath_hold_s": t, "deviation": breathing.breathing_fraction(t),
                   "liver_shift_mm": breathing.liver_shift_mm(t), "path": k, "target": "t",
                   "depth_mm": 80.0, "error_mm": e, "stage_errors_mm": stages,
-                  "error_without_2d_update_mm": 10.0, "slice_rotation_error_rad": 0.01,
+                  "error_without_2d_update_mm": 10.0, "slice_rotation_error_rad": r,
                   "slice_translation_error_mm": 1.0, "slice_seconds": 1.0}
-                 for t, k, e in ((0.5, 1, 1.0), (0.5, 2, 2.0), (2.0, 1, 3.0), (2.0, 2, 4.0))]
+                 for t, k, e, r in ((0.5, 1, 1.0, 0.01), (0.5, 2, 2.0, 0.01),
+                                    (2.0, 1, 3.0, 0.08), (2.0, 2, 4.0, 0.01))]
     sim = puncture.PunctureSimulation(settings, punctures, {}, {}, [], {})
     rows = puncture.summary_rows(sim)
     assert [r["error mean (mm)"] for r in rows] == pytest.approx([1.5, 3.5, 2.5])
     assert rows[0]["seed 003 Table III mean (mm)"] == 2.30
     assert rows[-1]["seed 003 Table III mean (mm)"] == 2.48
+    # One registration off by 0.08 rad: not a §V-B success, and it is the max.
+    assert [r["2D US–3D US success"] for r in rows] == ["2/2", "1/2", "3/4"]
+    assert rows[-1]["2D US–3D US max (rad / mm)"] == "0.080 / 1.00"
     split = puncture.stage_rows(sim)
     assert len(split) == len(puncture.STAGES) + 1
     assert split[-1]["max (mm)"] == pytest.approx(4.0)

@@ -637,19 +637,17 @@ def _tissue_texture(seed: int, grid: _Grid, labels: np.ndarray, patient_from_gri
 
 
 def _simulate_us(labels: np.ndarray, grid: _Grid, tumour_echo_map: np.ndarray | None,
-                 rng: np.random.Generator,
-                 texture: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 rng: np.random.Generator, texture: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """B-mode (uint8) and envelope (float32) of a label volume (z, y, x); beam along +y.
 
     ``texture``: relative echogenicity variation (z, y, x) fixed to the tissue
-    (:func:`_tissue_texture`); None = uniform regions.
+    (:func:`_tissue_texture`).
     """
     sx, sy, sz = grid.spacing
     echo = _table(US_ECHO)[labels]
     if tumour_echo_map is not None:
         echo = np.where(labels == LABELS["tumour"], tumour_echo_map, echo)
-    if texture is not None:
-        echo *= 1.0 + texture
+    echo *= 1.0 + texture
 
     sig = [US_PSF_MM[2] / sz, US_PSF_MM[1] / sy, US_PSF_MM[0] / sx]  # (z, y, x) voxels
     gain = np.prod([_gaussian_gain(s) for s in sig])

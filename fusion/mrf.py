@@ -48,22 +48,30 @@ Presets (:data:`PRESETS`): ``paper`` is the paper's search exactly (k = 5;
 radii 5/3/1 mm and 0.2/0.15/0.1 rad over the three levels; λ = 0.1; C = 30;
 N = 200; SSD on every fan pixel). ``fast`` is built to be quick on a CPU
 and to keep working from the far starts of seed 003 §V-B (up to 0.6 rad and
-15 mm per parameter), where on the digital abdomen, with speckle independent
-between the two images, the local MRF search alone stalls in a false
-minimum more often than not:
+15 mm per parameter). There, on the digital abdomen, with speckle
+independent between the two images, any single local search — the paper's
+MRF or a gradient one — stalls in a false minimum more often than not, and
+the coarse levels' similarity has minima as low as the truth's; the full
+resolution's does not. So the fast preset keeps several hypotheses through
+the pyramid and lets the finest level choose:
 
 1. a 1/8 level screens 4,096 Sobol points of the prior box by NCC on 800
-   fan pixels and polishes the 8 best (and the start) with a few
-   Levenberg–Marquardt steps (:func:`global_level`); NCC rather than a
+   fan pixels and polishes the 32 best (and the start) with ten
+   Levenberg–Marquardt steps each (:func:`global_level`); NCC rather than a
    mean SSD because it does not reward poses whose overlap with the volume
-   keeps only the darker part of the image;
-2. the MRF search of Algorithm 1 at 1/4 and 1/2, on 600 random fan pixels,
-   with C = 10 and a level ending once the translation radius is below a
-   quarter voxel (later labels could only move the pose by less);
-3. at full resolution, instead of 265-slice MRF iterations, a
-   Levenberg–Marquardt refinement of the chosen similarity on 8,000 fan
-   pixels (central-difference Jacobian of the trilinear slice, 13 slices a
-   step; :func:`refine_level`).
+   keeps only the darker part of the image; the 8 best go on;
+2. at 1/4 and 1/2, each hypothesis gets ten Levenberg–Marquardt steps of the
+   chosen similarity on 2,000 fan pixels (:func:`refine_level`); 3, then 2,
+   go on;
+3. at full resolution the 2 get ten steps on 8,000 fan pixels, and the one
+   with the better similarity on every fan pixel is the result.
+
+The MRF iterations of Algorithm 1 are left out of ``fast``: measured on the
+45 registrations of ``usnav bench slice-registration``, running them at 1/2
+on the surviving hypotheses (600 pixels, C = 10) lowered the successes from
+35 to 33 and raised the time from 1.2 to 1.6 s, and each costs 265 slices an
+iteration where a Levenberg–Marquardt step costs 17. Any level can run them
+(``max_iterations`` > 0), with several hypotheses or one.
 """
 
 from __future__ import annotations
@@ -123,6 +131,11 @@ class LevelSettings:
     all). ``min_radius_voxels``: also stop once the translation radius is below
     this fraction of the level's voxel (0 = never, as the paper).
     ``refine_iterations``: Levenberg–Marquardt steps after the MRF (0 = none).
+    ``global_candidates``: Sobol points screened over the prior box before the
+    local search (0 = none); ``global_keep`` of them (and the start) are refined.
+    ``keep``: hypotheses this level hands to the next, the best by its cost
+    (1 = a single search path, as the paper); those the last level keeps are
+    judged by the similarity on every fan pixel at full resolution.
     """
 
     factor: int
@@ -135,6 +148,7 @@ class LevelSettings:
     refine_iterations: int = 0
     global_candidates: int = 0
     global_keep: int = 8
+    keep: int = 1
 
     def radii(self) -> np.ndarray:
         return np.array([self.rotation_radius] * 3 + [self.translation_radius] * 3)
@@ -180,8 +194,12 @@ class SearchSettings:
                     raise ValueError(f"{where}: {label} must be a non-negative number, got {r}")
             if lv.max_iterations < 0 or lv.patience < 1 or lv.refine_iterations < 0:
                 raise ValueError(f"{where}: iterations must be ≥ 0 and patience ≥ 1")
-            if lv.global_candidates < 0 or lv.global_keep < 1:
-                raise ValueError(f"{where}: global_candidates must be ≥ 0 and global_keep ≥ 1")
+            if lv.global_candidates > 0 and lv.max_iterations > 0:
+                raise ValueError(f"{where}: a level screens the box (global_candidates) or "
+                                 "runs the MRF search (max_iterations), not both")
+            if lv.global_candidates < 0 or lv.global_keep < 1 or lv.keep < 1:
+                raise ValueError(f"{where}: global_candidates must be ≥ 0, global_keep and "
+                                 "keep ≥ 1")
             if lv.pixels is not None and lv.pixels < 16:
                 raise ValueError(f"{where}: pixels must be None (all) or at least 16, "
                                  f"got {lv.pixels}")
@@ -198,13 +216,13 @@ PRESETS: dict[str, SearchSettings] = {
     "fast": SearchSettings(
         "fast", labels=5, shrink=0.1,
         levels=(LevelSettings(8, 0.2, 5.0, max_iterations=0, pixels=800, refine_iterations=10,
-                              global_candidates=4096, global_keep=8),
-                LevelSettings(4, 0.2, 5.0, max_iterations=200, patience=10, pixels=600,
-                              min_radius_voxels=0.25),
-                LevelSettings(2, 0.15, 3.0, max_iterations=200, patience=10, pixels=600,
-                              min_radius_voxels=0.25),
+                              global_candidates=4096, global_keep=32, keep=8),
+                LevelSettings(4, 0.2, 5.0, max_iterations=0, pixels=2000,
+                              refine_iterations=10, keep=3),
+                LevelSettings(2, 0.15, 3.0, max_iterations=0, pixels=2000,
+                              refine_iterations=10, keep=2),
                 LevelSettings(1, 0.1, 1.0, max_iterations=0, pixels=8000,
-                              refine_iterations=10))),
+                              refine_iterations=10, keep=2))),
 }
 
 
@@ -437,14 +455,15 @@ def mrf_level(problem: _Problem, para, cost, level: LevelSettings, labels: int,
 
 
 def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
-                 rng: np.random.Generator) -> tuple[np.ndarray, float, int]:
-    """Screen the prior box, then refine the best few; returns (z, cost, candidates screened).
+                 rng: np.random.Generator) -> tuple[list[tuple[np.ndarray, float]], int]:
+    """Screen the prior box, then refine the best few; returns (hypotheses, candidates screened).
 
     ``global_candidates`` scrambled Sobol points (I. M. Sobol', USSR Comput.
     Math. Math. Phys. 7(4), 1967; ``scipy.stats.qmc``) fill the box of
     ``half_width`` around the start parameters; the ``global_keep`` best and
     the start itself each get ``refine_iterations`` Levenberg–Marquardt steps
-    (:func:`refine_level`), and the lowest cost wins: never worse than ``z``.
+    (:func:`refine_level`). The hypotheses come back as ``(z, cost)``, lowest
+    cost first; the start is among them, so the best is never worse than ``z``.
     """
     from scipy.stats import qmc
 
@@ -455,12 +474,12 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
                               problem.anchor)
     costs = problem.costs(cand)[0]
     order = [i for i in np.argsort(costs)[:level.global_keep] if math.isfinite(costs[i])]
-    best_z, best_cost = np.asarray(z, dtype=np.float64).copy(), cost
-    for z_i, c_i in [(best_z, best_cost)] + [(cand[i], float(costs[i])) for i in order]:
-        z_r, c_r, _ = refine_level(problem, z_i, c_i, level.refine_iterations)
-        if c_r < best_cost:
-            best_z, best_cost = z_r, c_r
-    return best_z, best_cost, len(cand)
+    seeds = [(np.asarray(z, dtype=np.float64).copy(), cost)]
+    seeds += [(cand[i], float(costs[i])) for i in order]
+    hypotheses = [refine_level(problem, z_i, c_i, level.refine_iterations)[:2]
+                  for z_i, c_i in seeds]
+    hypotheses.sort(key=lambda h: h[1])
+    return hypotheses, len(cand)
 
 
 def refine_level(problem: _Problem, para, cost, iterations: int) -> tuple[np.ndarray, float, int]:
@@ -543,6 +562,7 @@ class SliceRegistrationResult:
     seconds: float
     device: str
     settings: dict = field(default_factory=dict)
+    hypotheses: list[int] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {
@@ -559,6 +579,7 @@ class SliceRegistrationResult:
             "refine_iterations": list(self.refine_iterations),
             "global_candidates": list(self.global_candidates),
             "slices": list(self.slices),
+            "hypotheses": list(self.hypotheses),
             "seconds": self.seconds,
             "device": self.device,
             "settings": self.settings,
@@ -684,39 +705,59 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
             f"fall inside the volume (at least {100 * settings.min_overlap:.0f}% needed): the "
             "image misses the volume; check the initial transform")
 
-    z = z0.copy()
-    iterations, refines, generations, slices = [], [], [], []
+    hypotheses = [z0.copy()]
+    iterations, refines, generations, slices, carried = [], [], [], [], []
     half_width = np.where(np.isfinite(bound), bound, np.repeat(DEFAULT_MAX_MOTION, 3))
     for lv in settings.levels:
         prob = problem_at(lv.factor, lv.pixels)
-        cost = prob.cost(z)
         n_mrf = n_ref = n_glob = 0
+        found: list[tuple[np.ndarray, float]] = []
         if lv.global_candidates > 0:
             # Candidates are scored by NCC: unlike a mean SSD it does not favour poses
             # whose overlap with the volume covers only the darker part of the image.
             scout = replace(prob, similarity="ncc")
-            scout_cost = scout.cost(z)
-            if math.isfinite(scout_cost):
-                z, _, n_glob = global_level(scout, z, scout_cost, lv, half_width, rng)
-                prob.slices += scout.slices
+            for z in hypotheses:
+                scout_cost = scout.cost(z)
+                if math.isfinite(scout_cost):
+                    screened, n = global_level(scout, z, scout_cost, lv, half_width, rng)
+                    found += screened
+                    n_glob += n
+                    n_ref += lv.refine_iterations * len(screened)
+                else:
+                    found.append((z, scout_cost))
+            prob.slices += scout.slices
+        else:
+            for z in hypotheses:
                 cost = prob.cost(z)
-        if math.isfinite(cost):  # a pixel subset can fall short of the overlap where all did not
-            if lv.max_iterations > 0:
-                z, cost, n_mrf = mrf_level(prob, z, cost, lv, settings.labels, settings.shrink)
-            if lv.refine_iterations > 0 and lv.global_candidates == 0:
-                z, cost, n_ref = refine_level(prob, z, cost, lv.refine_iterations)
+                # A pixel subset can fall short of the overlap where all did not.
+                if math.isfinite(cost):
+                    if lv.max_iterations > 0:
+                        z, cost, n = mrf_level(prob, z, cost, lv, settings.labels,
+                                               settings.shrink)
+                        n_mrf += n
+                    if lv.refine_iterations > 0:
+                        z, cost, n = refine_level(prob, z, cost, lv.refine_iterations)
+                        n_ref += n
+                found.append((z, cost))
+        found.sort(key=lambda h: h[1])
+        hypotheses = [z for z, _ in found[:lv.keep]]
         iterations.append(n_mrf)
         refines.append(n_ref)
         generations.append(n_glob)
         slices.append(prob.slices)
+        carried.append(len(hypotheses))
+    # The survivors of the last level are judged on every fan pixel at full resolution.
+    finals = full.costs(np.array(hypotheses))
+    best = int(np.argmin(finals[0]))
+    z = hypotheses[best]
     para = full.params(z)[0]
-    after, overlap_after = (float(v[0]) for v in full.costs(z[None]))
+    after, overlap_after = float(finals[0][best]), float(finals[1][best])
     return SliceRegistrationResult(
         us2d_from_us3d=tf.transform_from_euler(para), params=para, params_init=para0,
         preset=settings.name, similarity=similarity, similarity_before=before,
         similarity_after=after, overlap_before=overlap_before, overlap_after=overlap_after,
         iterations=iterations, refine_iterations=refines, global_candidates=generations,
-        slices=slices,
+        slices=slices, hypotheses=carried,
         seconds=time.perf_counter() - start, device=str(dev),
         settings={"labels": settings.labels, "shrink": settings.shrink,
                   "min_overlap": settings.min_overlap, "pivot": settings.pivot,

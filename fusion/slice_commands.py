@@ -267,9 +267,11 @@ def add_register_commands(sub: argparse._SubParsersAction) -> None:
     from fusion import mrf
 
     s = sub.add_parser(
-        "slice", help="2D US to 3D US: MRF search for us2d_from_us3d (seed 003 Alg. 1)",
+        "slice", help="2D US to 3D US: us2d_from_us3d (seed 003 Alg. 1, or multi-start)",
         description="Find the rigid us2d_from_us3d that makes the 2D US image match the slice "
-        "of the 3D US volume (seed 003 §IV-C, Algorithm 1: six-node MRF, three-level pyramid). "
+        "of the 3D US volume (seed 003 §IV-C). --preset paper is Algorithm 1: the six-node "
+        "MRF on a three-level pyramid; --preset fast screens the prior box and refines "
+        "several hypotheses down the pyramid. "
         "Parameters are (rx, ry, rz, tx, ty, tz) of us2d_from_us3d itself, radians and mm, "
         "R = Rz·Rx·Ry; us2d has its origin at the centre of pixel (0, 0), x along columns, "
         "y along rows. The volume's frame is its physical space as SimpleITK reads it.")

@@ -25,7 +25,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "demo", help="run the whole system on the built-in case against ground truth",
         description="Run every stage on the built-in synthetic case: the geometry checks, then "
         "seed 003's chain (probe, dual-arm and needle calibrations, 3D US-CT by vessel CPD, "
-        "2D US-3D US by MRF at a breath hold, the plan, the robot pose, simulated punctures). "
+        "2D US-3D US slice registration at a breath hold, the plan, the robot pose, simulated "
+        "punctures). "
         "Prints one table: each stage's result against ground truth and the paper's figure.")
     demo.add_argument("--seed", type=int, default=3, help="random seed of the case (default 3)")
     demo.add_argument("--out", metavar="DIR", help="write volumes, transforms, plan, markups "

@@ -5,7 +5,7 @@ file round trip, a robust pivot, eq. 8–11 on an exact chain); then the
 clinical chain of seed 003 in one pass of the puncture digital twin
 (:mod:`planning.puncture`) at one breath hold: probe, dual-arm and needle
 calibrations from noisy measurements, 3D US–CT by vessel CPD, 2D US–3D US by
-the MRF search, the plan on the CT (with a path through a vessel refused),
+the slice registration (fast preset), the plan on the CT (with a path through a vessel refused),
 the robot pose, and the simulated punctures. Each stage reports what it
 achieved against the truth and the paper's figure; with ``--out`` the
 volumes, transforms (ITK ``.tfm`` and JSON), plan, markups and figures are
@@ -201,10 +201,10 @@ def chain_stages(sim, out: Path | None = None) -> list[StageResult]:
     reg = frame["registration"]
     rot, trans = tf.pose_error(reg.us2d_from_us3d, frame["us2d_from_us3d"])
     ps = [q for q in sim.punctures if q["breath_hold_s"] == t]
-    at_targets = ps[0]["stage_errors_mm"]["2D US–3D US (MRF)"]
+    at_targets = ps[0]["stage_errors_mm"]["2D US–3D US"]
     stale = ps[0]["error_without_2d_update_mm"]
     results.append(StageResult(
-        f"2D US–3D US at breath hold {t:g} s (MRF, {sim.settings.preset} preset, "
+        f"2D US–3D US at breath hold {t:g} s ({sim.settings.preset} preset, "
         f"{sim.settings.similarity.upper()})",
         f"{rot:.3f} rad, {trans:.2f} mm in {reg.seconds:.1f} s; at the target "
         f"{at_targets:.2f} mm (liver moved {ps[0]['liver_shift_mm']:.1f} mm)",

@@ -17,7 +17,7 @@ measurements with realistic noise, and the truth is known:
   (:func:`calib.tcp.tcp_four_posture`); the needle axis is the mechanism's design;
 - ``us3d_from_ct`` — vessel CPD (:func:`fusion.vessel_registration.register_vessels`)
   on the digital abdomen's CT and 3D US at the reference breath hold t = 0;
-- ``us2d_from_us3d`` — at each breath hold, the MRF slice registration
+- ``us2d_from_us3d`` — at each breath hold, the slice registration
   (:func:`fusion.mrf.register_slice`) of a 2D US image (independent speckle,
   the phantom shifted by eq. 7 under the still probe) to the 3D US, started
   from the reference ``us2d_from_us3d₀`` with the label space bounded by the
@@ -72,7 +72,7 @@ TABLE_III = {0.5: 2.30, 1.0: 2.38, 1.5: 2.78, 2.0: 2.46}
 TABLE_III_MEAN, TABLE_III_MAX = 2.48, 3.19
 
 STAGES = ("probe calibration", "dual-arm calibration", "needle TCP", "3D US–CT (CPD)",
-          "2D US–3D US (MRF)", "arm and insertion repeatability")
+          "2D US–3D US", "arm and insertion repeatability")
 """The links whose error each puncture is split into (see the module docstring)."""
 
 # The needle frame nt (Y back along the needle) in the flange: the needle advances along
@@ -464,7 +464,7 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
                 "dual-arm calibration": dict(exact, pb_from_ib=used["pb_from_ib"]),
                 "needle TCP": dict(exact, pf_from_nt=used["pf_from_nt"]),
                 "3D US–CT (CPD)": dict(exact, us3d_from_ct=used["us3d_from_ct"]),
-                "2D US–3D US (MRF)": dict(exact, us2d_from_us3d=used["us2d_from_us3d"]),
+                "2D US–3D US": dict(exact, us2d_from_us3d=used["us2d_from_us3d"]),
             }
             stage_errors = {s: _tip_error(m, dict(exact), entry, target, np.zeros(3), 0.0)
                             for s, m in only.items()}
@@ -590,10 +590,10 @@ def add_benchmarks(bench) -> None:
     p = bench.add_parser(
         "puncture", help="seed 003 §V-C digital twin: 20 punctures at 4 breath holds vs Table III",
         description="Simulate seed 003's puncture experiment end to end: probe, dual-arm and "
-        "TCP calibrations from noisy measurements, vessel CPD (3D US-CT), MRF slice "
-        "registration (2D US-3D US) at each breath hold, paths planned on the CT, the needle "
-        "pose (eq. 8-11), arm and insertion repeatability. Prints the errors beside Table III "
-        "and how much each stage contributes.")
+        "TCP calibrations from noisy measurements, vessel CPD (3D US-CT), slice "
+        "registration (2D US-3D US, fast preset) at each breath hold, paths planned on the "
+        "CT, the needle pose (eq. 8-11), arm and insertion repeatability. Prints the errors "
+        "beside Table III and how much each stage contributes.")
     p.add_argument("--quick", action="store_true",
                    help="small phantom, breath holds 0.5 and 2 s, 2 paths each")
     p.add_argument("--seed", type=int, default=3, help="phantom and noise seed (3)")

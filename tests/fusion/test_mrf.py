@@ -138,6 +138,31 @@ def test_fast_preset_from_a_far_start_and_ncc_under_gain(pair):
     assert res.global_candidates[0] == 4096
 
 
+def test_fast_preset_carries_hypotheses_from_starts_as_far_as_seed_003s(pair):
+    # Starts of the §V-B range (±0.5 rad, ±12 mm per parameter); on this pair one single
+    # search path (keep = 1) ends 0.5 rad away from the third of them.
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        init = pair.params + np.concatenate([rng.uniform(-0.5, 0.5, 3),
+                                             rng.uniform(-12, 12, 3)])
+        res = mrf.register_slice(pair.us3d, pair.us2d, pair.spacing, init, preset="fast",
+                                 mask=pair.fan, seed=i, device="cpu")
+        assert np.linalg.norm(res.params[:3] - pair.params[:3]) < 0.01
+        assert np.linalg.norm(res.params[3:] - pair.params[3:]) < 0.2
+        assert res.hypotheses == [lv.keep for lv in mrf.PRESETS["fast"].levels]
+        assert res.to_dict()["hypotheses"] == res.hypotheses
+
+
+def test_a_level_screens_or_runs_the_mrf_not_both(pair):
+    both = mrf.SearchSettings("x", 5, 0.1, (mrf.LevelSettings(
+        4, 0.1, 1.0, max_iterations=5, global_candidates=64),))
+    with pytest.raises(ValueError, match="not both"):
+        mrf.register_slice(pair.us3d, pair.us2d, pair.spacing, pair.params, preset=both)
+    none_kept = mrf.SearchSettings("x", 5, 0.1, (mrf.LevelSettings(4, 0.1, 1.0, keep=0),))
+    with pytest.raises(ValueError, match="keep"):
+        mrf.register_slice(pair.us3d, pair.us2d, pair.spacing, pair.params, preset=none_kept)
+
+
 def test_prior_bounds_every_parameter(pair):
     init = pair.params + np.array([0.05, 0.0, 0.0, 3.0, 0.0, 0.0])
     res = mrf.register_slice(pair.us3d, pair.us2d, pair.spacing, init, preset=SMALL,

@@ -49,10 +49,11 @@ radii 5/3/1 mm and 0.2/0.15/0.1 rad over the three levels; λ = 0.1; C = 30;
 N = 200; SSD on every fan pixel). ``fast`` is built to be quick on a CPU
 and to keep working from the far starts of seed 003 §V-B (up to 0.6 rad and
 15 mm per parameter). There, on the digital abdomen, with speckle
-independent between the two images, any single local search — the paper's
-MRF or a gradient one — stalls in a false minimum more often than not, and
-the coarse levels' similarity has minima as low as the truth's; the full
-resolution's does not. So the fast preset keeps several hypotheses through
+independent between the two images, one search path — the paper's MRF, or
+the screen's best pose refined — ends in a false minimum about half the time
+(the earlier ``fast``: 24 of 45 successes), and the coarse levels'
+similarity has minima as low as the truth's; at full resolution the truth
+ranks first. So the fast preset keeps several hypotheses through
 the pyramid and lets the finest level choose:
 
 1. a 1/8 level screens 4,096 Sobol points of the prior box by NCC on 800
@@ -67,11 +68,13 @@ the pyramid and lets the finest level choose:
    with the better similarity on every fan pixel is the result.
 
 The MRF iterations of Algorithm 1 are left out of ``fast``: measured on the
-45 registrations of ``usnav bench slice-registration``, running them at 1/2
-on the surviving hypotheses (600 pixels, C = 10) lowered the successes from
-35 to 33 and raised the time from 1.2 to 1.6 s, and each costs 265 slices an
-iteration where a Levenberg–Marquardt step costs 17. Any level can run them
-(``max_iterations`` > 0), with several hypotheses or one.
+45 registrations of ``usnav bench slice-registration`` (SSD), running them on
+each hypothesis instead of the Levenberg–Marquardt steps (600 pixels, C = 10,
+as an earlier ``fast`` did) gave 31 successes and 1.9 s a registration at
+1/2, 33 and 3.0 s at 1/4, against 36 and 1.1 s without them: an MRF
+iteration samples 265 slices where a Levenberg–Marquardt step samples 17.
+Any level can still run them (``max_iterations`` > 0), with one hypothesis
+or several.
 """
 
 from __future__ import annotations
@@ -463,7 +466,8 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
     ``half_width`` around the start parameters; the ``global_keep`` best and
     the start itself each get ``refine_iterations`` Levenberg–Marquardt steps
     (:func:`refine_level`). The hypotheses come back as ``(z, cost)``, lowest
-    cost first; the start is among them, so the best is never worse than ``z``.
+    cost first; the start is among them where its own cost is finite, so the
+    best is never worse than ``z``.
     """
     from scipy.stats import qmc
 
@@ -474,8 +478,10 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
                               problem.anchor)
     costs = problem.costs(cand)[0]
     order = [i for i in np.argsort(costs)[:level.global_keep] if math.isfinite(costs[i])]
-    seeds = [(np.asarray(z, dtype=np.float64).copy(), cost)]
+    seeds = [(np.asarray(z, dtype=np.float64).copy(), cost)] if math.isfinite(cost) else []
     seeds += [(cand[i], float(costs[i])) for i in order]
+    if not seeds:  # nothing in the box overlaps the volume enough: keep the start
+        return [(np.asarray(z, dtype=np.float64).copy(), cost)], len(cand)
     hypotheses = [refine_level(problem, z_i, c_i, level.refine_iterations)[:2]
                   for z_i, c_i in seeds]
     hypotheses.sort(key=lambda h: h[1])
@@ -717,14 +723,12 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
             # whose overlap with the volume covers only the darker part of the image.
             scout = replace(prob, similarity="ncc")
             for z in hypotheses:
-                scout_cost = scout.cost(z)
-                if math.isfinite(scout_cost):
-                    screened, n = global_level(scout, z, scout_cost, lv, half_width, rng)
-                    found += screened
-                    n_glob += n
-                    n_ref += lv.refine_iterations * len(screened)
-                else:
-                    found.append((z, scout_cost))
+                # Screened even where the start itself falls short of the overlap on this
+                # level's pixels (a coarse volume is a little smaller than the full one).
+                screened, n = global_level(scout, z, scout.cost(z), lv, half_width, rng)
+                found += screened
+                n_glob += n
+                n_ref += lv.refine_iterations * len(screened)
             prob.slices += scout.slices
         else:
             for z in hypotheses:

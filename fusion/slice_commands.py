@@ -237,7 +237,8 @@ def _register_slice(args: argparse.Namespace) -> int:
     name = result.similarity.upper()
     print(f"us2d_from_us3d ({result.preset}): {name} {result.similarity_before:.4g} → "
           f"{result.similarity_after:.4g}, overlap {100 * result.overlap_after:.0f}%, "
-          f"iterations {result.iterations}, {result.seconds:.2f} s"
+          f"MRF iterations {result.iterations}, hypotheses {result.hypotheses}, "
+          f"{result.seconds:.2f} s"
           + (f"; wrote {args.out}" if args.out else "")
           + (f" and {args.overlay}" if args.overlay else ""))
     return 0

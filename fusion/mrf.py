@@ -71,7 +71,8 @@ The MRF iterations of Algorithm 1 are left out of ``fast``: measured on the
 45 registrations of ``usnav bench slice-registration`` (SSD), running them on
 each hypothesis instead of the Levenberg–Marquardt steps (600 pixels, C = 10,
 as an earlier ``fast`` did) gave 31 successes and 1.9 s a registration at
-1/2, 33 and 3.0 s at 1/4, against 36 and 1.1 s without them: an MRF
+1/2, 33 and 3.0 s at 1/4, against 36 and 1.1 s without them (all four
+measured before a fix of the screen that added one success): an MRF
 iteration samples 265 slices where a Levenberg–Marquardt step samples 17.
 Any level can still run them (``max_iterations`` > 0), with one hypothesis
 or several.
@@ -458,8 +459,8 @@ def mrf_level(problem: _Problem, para, cost, level: LevelSettings, labels: int,
 
 
 def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
-                 rng: np.random.Generator) -> tuple[list[tuple[np.ndarray, float]], int]:
-    """Screen the prior box, then refine the best few; returns (hypotheses, candidates screened).
+                 rng: np.random.Generator) -> tuple[list[tuple[np.ndarray, float]], int, int]:
+    """Screen the prior box, then refine the best few; (hypotheses, candidates, LM steps).
 
     ``global_candidates`` scrambled Sobol points (I. M. Sobol', USSR Comput.
     Math. Math. Phys. 7(4), 1967; ``scipy.stats.qmc``) fill the box of
@@ -481,11 +482,10 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
     seeds = [(np.asarray(z, dtype=np.float64).copy(), cost)] if math.isfinite(cost) else []
     seeds += [(cand[i], float(costs[i])) for i in order]
     if not seeds:  # nothing in the box overlaps the volume enough: keep the start
-        return [(np.asarray(z, dtype=np.float64).copy(), cost)], len(cand)
-    hypotheses = [refine_level(problem, z_i, c_i, level.refine_iterations)[:2]
-                  for z_i, c_i in seeds]
-    hypotheses.sort(key=lambda h: h[1])
-    return hypotheses, len(cand)
+        return [(np.asarray(z, dtype=np.float64).copy(), cost)], len(cand), 0
+    refined = [refine_level(problem, z_i, c_i, level.refine_iterations) for z_i, c_i in seeds]
+    hypotheses = sorted(((z_r, c_r) for z_r, c_r, _ in refined), key=lambda h: h[1])
+    return hypotheses, len(cand), sum(n for _, _, n in refined)
 
 
 def refine_level(problem: _Problem, para, cost, iterations: int) -> tuple[np.ndarray, float, int]:
@@ -725,10 +725,11 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
             for z in hypotheses:
                 # Screened even where the start itself falls short of the overlap on this
                 # level's pixels (a coarse volume is a little smaller than the full one).
-                screened, n = global_level(scout, z, scout.cost(z), lv, half_width, rng)
+                screened, n, steps = global_level(scout, z, scout.cost(z), lv, half_width,
+                                                  rng)
                 found += screened
                 n_glob += n
-                n_ref += lv.refine_iterations * len(screened)
+                n_ref += steps
             prob.slices += scout.slices
         else:
             for z in hypotheses:

@@ -71,7 +71,7 @@ The MRF iterations of Algorithm 1 are left out of ``fast``: measured on the
 45 registrations of ``usnav bench slice-registration`` (SSD), running them on
 each hypothesis instead of the Levenberg–Marquardt steps (600 pixels, C = 10,
 as an earlier ``fast`` did) gave 31 successes and 1.9 s a registration at
-1/2, 33 and 3.0 s at 1/4, against 36 and 1.1 s without them (all four
+1/2, 33 and 3.0 s at 1/4, against 36 and 1.1 s without them (all three
 measured before a fix of the screen that added one success): an MRF
 iteration samples 265 slices where a Levenberg–Marquardt step samples 17.
 Any level can still run them (``max_iterations`` > 0), with one hypothesis

@@ -153,6 +153,30 @@ def test_fast_preset_carries_hypotheses_from_starts_as_far_as_seed_003s(pair):
         assert res.to_dict()["hypotheses"] == res.hypotheses
 
 
+def test_the_screen_runs_where_the_start_misses_the_volume(pair):
+    from fusion import slicing
+
+    level = slicing.volume_pyramid(pair.us3d, (1,), "cpu")[0]
+    pixels, sp, fan = slicing.check_image(pair.us2d, pair.spacing, pair.fan)
+    img = slicing.image_pyramid(pixels, sp, fan, (1,))[0]
+    idx = np.flatnonzero(img.mask.reshape(-1))
+    centre = np.append(img.points(idx).mean(axis=0), 0.0)
+    start = pair.params + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 60.0])  # 60 mm off the plane
+    half_width = np.array([0.3, 0.3, 0.3, 70.0, 70.0, 70.0])
+    problem = mrf._Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], "ncc",
+                           slicing.MIN_OVERLAP, start - half_width, start + half_width,
+                           centre, mrf.search_frame(start, centre))
+    z0 = np.concatenate([start[:3], np.zeros(3)])
+    assert not np.isfinite(problem.cost(z0))
+    screen = mrf.LevelSettings(1, 0.1, 1.0, global_candidates=256, global_keep=4,
+                               refine_iterations=2)
+    hypotheses, screened, steps = mrf.global_level(problem, z0, problem.cost(z0), screen,
+                                                   half_width, np.random.default_rng(0))
+    assert screened == 256 and len(hypotheses) == 4 and steps > 0
+    costs = [c for _, c in hypotheses]
+    assert np.all(np.isfinite(costs)) and costs == sorted(costs)
+
+
 def test_a_level_screens_or_runs_the_mrf_not_both(pair):
     both = mrf.SearchSettings("x", 5, 0.1, (mrf.LevelSettings(
         4, 0.1, 1.0, max_iterations=5, global_candidates=64),))

@@ -27,6 +27,12 @@ PAPER_FIGURES = {"registrations": 45, "rotation_before": 0.526, "rotation_after"
 SUCCESS = {"rotation_rad": 0.05, "translation_mm": 5.0}
 
 
+def succeeded(rotation_rad, translation_mm) -> np.ndarray:
+    """Seed 003 §V-B's success of registrations: within 0.05 rad and 5 mm of the truth."""
+    return ((np.asarray(rotation_rad) <= SUCCESS["rotation_rad"])
+            & (np.asarray(translation_mm) <= SUCCESS["translation_mm"]))
+
+
 # --------------------------------------------------------------------------- inputs
 
 
@@ -344,7 +350,7 @@ def _row(name: str, runs: list[dict], note: str = "") -> dict:
         return np.array([r[key] for r in runs], dtype=float)
 
     rb, ra, tb, ta = (col(k) for k in ("rot_before", "rot_after", "trans_before", "trans_after"))
-    ok = (ra <= SUCCESS["rotation_rad"]) & (ta <= SUCCESS["translation_mm"])
+    ok = succeeded(ra, ta)
     return {
         "preset": name,
         "registrations": len(runs),

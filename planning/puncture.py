@@ -500,7 +500,7 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
 
 def summary_rows(sim: PunctureSimulation) -> list[dict]:
     """One row per breath hold and one for all punctures, beside seed 003's Table III."""
-    from fusion.slice_commands import SUCCESS
+    from fusion.slice_commands import succeeded
 
     rows = []
     groups = [(t, [p for p in sim.punctures if p["breath_hold_s"] == t])
@@ -510,7 +510,7 @@ def summary_rows(sim: PunctureSimulation) -> list[dict]:
         e = np.array([p["error_mm"] for p in ps])
         rot = np.array([p["slice_rotation_error_rad"] for p in ps])
         tra = np.array([p["slice_translation_error_mm"] for p in ps])
-        n_ok = int(np.sum((rot <= SUCCESS["rotation_rad"]) & (tra <= SUCCESS["translation_mm"])))
+        n_ok = int(np.sum(succeeded(rot, tra)))
         rows.append({
             "breath hold (s)": t if t == "all" else f"{t:g}",
             "deviation": "" if t == "all" else f"{ps[0]['deviation']:.2f}a",
@@ -523,7 +523,6 @@ def summary_rows(sim: PunctureSimulation) -> list[dict]:
                 [p["error_without_2d_update_mm"] for p in ps])),
             "2D US–3D US error (rad / mm)": f"{rot.mean():.3f} / {tra.mean():.2f}",
             "2D US–3D US max (rad / mm)": f"{rot.max():.3f} / {tra.max():.2f}",
-            # seed 003 §V-B's success: within 0.05 rad and 5 mm
             "2D US–3D US success": f"{n_ok}/{len(ps)}",
             "s / 2D registration": float(np.mean([p["slice_seconds"] for p in ps])),
         })

@@ -590,7 +590,7 @@ def add_benchmarks(bench) -> None:
         "puncture", help="seed 003 §V-C digital twin: 20 punctures at 4 breath holds vs Table III",
         description="Simulate seed 003's puncture experiment end to end: probe, dual-arm and "
         "TCP calibrations from noisy measurements, vessel CPD (3D US-CT), slice "
-        "registration (2D US-3D US, fast preset) at each breath hold, paths planned on the "
+        "registration (2D US-3D US, --preset) at each breath hold, paths planned on the "
         "CT, the needle pose (eq. 8-11), arm and insertion repeatability. Prints the errors "
         "beside Table III and how much each stage contributes.")
     p.add_argument("--quick", action="store_true",

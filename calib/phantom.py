@@ -31,16 +31,16 @@ Files:
 - a PLUS device-set configuration (``.xml``), read through
   :func:`calib.io.plus_config.read_plus_config`.
 
-:func:`load_phantom` picks by extension.
+The files are read and written by :mod:`calib.io.phantom_files`
+(:func:`~calib.io.phantom_files.load_phantom` picks by extension); this
+module is the data and its dict form only.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -51,11 +51,6 @@ __all__ = [
     "PhantomDefinition",
     "phantom_from_dict",
     "phantom_to_dict",
-    "load_phantom",
-    "load_phantom_json",
-    "save_phantom_json",
-    "load_phantom_yaml",
-    "save_phantom_yaml",
 ]
 
 NWIRE = "NWire"
@@ -232,77 +227,3 @@ def phantom_from_dict(data) -> PhantomDefinition:
     if not isinstance(description, Mapping):
         raise ValueError("description: expected a mapping")
     return PhantomDefinition(name, tuple(patterns), tuple(landmarks), dict(description))
-
-
-# ---- files --------------------------------------------------------------------------------
-# calib.io imports this module, so its helpers are imported inside the functions.
-
-
-def _load_with(path, parse, fmt: str, errors: tuple) -> PhantomDefinition:
-    from calib.io.errors import FileFormatError
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(path, "no such file")
-    try:
-        data = parse(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, *errors) as exc:
-        raise FileFormatError(path, f"not valid {fmt}: {exc}") from None
-    try:
-        return phantom_from_dict(data)
-    except ValueError as exc:
-        raise FileFormatError(path, str(exc)) from None
-
-
-def load_phantom_json(path) -> PhantomDefinition:
-    """Read a phantom from our JSON format."""
-    return _load_with(path, json.loads, "JSON", (json.JSONDecodeError,))
-
-
-def save_phantom_json(path, phantom: PhantomDefinition) -> None:
-    """Write ``phantom`` as JSON (atomically)."""
-    from calib.io._atomic import atomic_write
-
-    text = json.dumps(phantom_to_dict(phantom), indent=2) + "\n"
-    with atomic_write(path) as f:
-        f.write(text)
-
-
-def load_phantom_yaml(path) -> PhantomDefinition:
-    """Read a phantom from our YAML format (same keys as the JSON one)."""
-    import yaml
-
-    return _load_with(path, yaml.safe_load, "YAML", (yaml.YAMLError,))
-
-
-def save_phantom_yaml(path, phantom: PhantomDefinition) -> None:
-    """Write ``phantom`` as YAML (atomically)."""
-    import yaml
-
-    from calib.io._atomic import atomic_write
-
-    text = yaml.safe_dump(phantom_to_dict(phantom), sort_keys=False, default_flow_style=None)
-    with atomic_write(path) as f:
-        f.write(text)
-
-
-def load_phantom(path) -> PhantomDefinition:
-    """Read a phantom from ``.json``, ``.yaml``/``.yml`` or a PLUS configuration ``.xml``."""
-    from calib.io.errors import FileFormatError
-
-    path = Path(path)
-    ext = path.suffix.lower()
-    if ext == ".json":
-        return load_phantom_json(path)
-    if ext in (".yaml", ".yml"):
-        return load_phantom_yaml(path)
-    if ext == ".xml":
-        from calib.io.plus_config import read_plus_config
-
-        phantom = read_plus_config(path).phantom
-        if phantom is None:
-            raise FileFormatError(path, "no <PhantomDefinition> in this PLUS configuration")
-        return phantom
-    raise FileFormatError(
-        path, f"unknown phantom file type {ext or '(none)'!r} (expected .json, .yaml, .yml, .xml)"
-    )

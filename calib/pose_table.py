@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.io.errors import FileFormatError
+from calib.io.numbers import parse_numbers
 from calib.transforms import invert, transform_from_quaternion, transform_from_rotvec
 
 __all__ = ["PoseInput", "read_poses", "read_points", "read_table", "pair_poses",
@@ -275,14 +276,7 @@ def pair_poses(a: PoseInput, b: PoseInput, a_name: str, b_name: str
 
 def parse_point(text: str, name: str = "point") -> np.ndarray:
     """``"x,y,z"`` (commas or spaces) → a 3-vector, or raise naming the argument."""
-    parts = [p for p in re.split(r"[,\s;]+", str(text).strip()) if p]
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        raise ValueError(f"{name}: {text!r} is not three numbers x,y,z") from None
-    if len(values) != 3 or not np.all(np.isfinite(values)):
-        raise ValueError(f"{name}: {text!r} is not three finite numbers x,y,z")
-    return np.array(values)
+    return parse_numbers(text, name, 3)
 
 
 def read_points(path, what: str = "points") -> np.ndarray:

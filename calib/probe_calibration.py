@@ -1,11 +1,9 @@
-"""Probe calibration from tracked wire points: the pixel→probe transform and its errors.
+"""Probe calibration from tracked wire points: the solvers for the pixel→probe transform.
 
-Every solver returns ``probe_from_image``, a 4×4 mapping pixel coordinates
-``(u, v, 0, 1)`` (u = column, v = row) to millimetres in the tracked probe's
-frame, with the pixel spacing in its first two columns, as PLUS's Image→Probe
-does. Its third column is the unit image normal times the mean pixel size
-(PLUS's convention, vtkPlusProbeCalibrationAlgo), so the matrix can be
-inverted.
+Every solver returns ``probe_from_image``, the 4×4 pixel→probe transform with
+the pixel spacing in its first two columns (PLUS's Image→Probe; see
+:mod:`calib.probe_observations` for the convention and for
+:class:`~calib.probe_observations.WireObservations`, the input).
 
 Solvers (:func:`calibrate_probe` picks one by name):
 
@@ -33,22 +31,9 @@ Solvers (:func:`calibrate_probe` picks one by name):
    ``r_z = r_u × r_v`` (eq. 8). Works on any phantom whose wires are known,
    N-wire or not.
 
-Errors, as PLUS and the papers report them:
-
-- PRE3D (:func:`pre3d_errors`, :func:`best_fraction_stats`): distance between
-  a middle-wire point mapped by the calibration and its position from the
-  phantom geometry, in the probe frame; PLUS reports the mean and population
-  std of the best 95 %.
-- IPE (:func:`reprojection_errors_2d`): segmented minus predicted wire
-  position in pixels, per wire (PLUS's 2D reprojection error).
-- e_d, e_θ (:func:`wire_distance_errors`, :func:`wire_angle_errors`): seed
-  004's distance of reconstructed points to their wire and the angle between
-  the line fitted to them and the wire.
-- CR and PRA (:func:`calibration_reproducibility`,
-  :func:`point_reconstruction_accuracy`): seed 003's Tables I and II
-  (Carbajal et al.'s definitions): spread of the image centre and corners
-  mapped by repeated calibrations, and each calibration's point
-  reconstruction error on the next data set.
+:class:`ProbeCalibrationResult` reports the calibration's PRE3D; that and the
+other error statistics (IPE, seed 004's e_d/e_θ, seed 003's CR and PRA,
+comparisons) are in :mod:`calib.probe_errors`.
 
 Phantom registration from divots (seed 003, Fig. 3c) is
 :func:`register_phantom`, the foundation's paired-point registration.
@@ -68,126 +53,31 @@ from scipy.spatial.transform import Rotation
 
 from calib.nwire import middle_wire_points, nwire_triples
 from calib.phantom import PhantomDefinition
+from calib.probe_errors import pre3d
+from calib.probe_observations import (
+    WireObservations,
+    complete_probe_from_image,
+    compose_probe_from_image,
+    decompose_probe_from_image,
+    wire_lines,
+)
 from calib.registration import PointRegistration, paired_point_registration
-from calib.transforms import as_transform, orthonormalize
 
 __all__ = [
     "METHODS",
-    "WireObservations",
+    "MIN_FRAMES",
     "ProbeCalibrationResult",
-    "complete_probe_from_image",
     "probe_from_image_svd",
     "probe_from_image_linear",
     "probe_from_image_lm",
     "probe_from_image_five_wire",
     "pixel_spacing_from_phantom",
     "calibrate_probe",
-    "pre3d_errors",
-    "best_fraction_stats",
-    "pre3d",
-    "wire_crossings",
-    "reprojection_errors_2d",
-    "ipe_per_wire",
-    "wire_distance_errors",
-    "wire_angle_errors",
-    "seed004_wire_errors",
-    "calibration_reproducibility",
-    "point_reconstruction_accuracy",
-    "compare_probe_calibrations",
     "register_phantom",
 ]
 
 METHODS = ("svd", "linear", "lm", "five-wire")
 MIN_FRAMES = 10  # PLUS's MIN_NUMBER_OF_VALID_CALIBRATION_FRAMES
-
-
-# ---- observations ---------------------------------------------------------------------------
-
-
-@dataclass(eq=False)
-class WireObservations:
-    """Segmented wire points of tracked frames, ready for calibration.
-
-    Attributes:
-        phantom: the phantom; wire ``w`` is ``phantom.wires[w]``.
-        points_px: (F, W, 2) image points (u, v) per frame and wire; NaN where
-            the wire was not found.
-        probe_from_phantom: (F, 4, 4) rigid, per frame (from tracking and the
-            phantom registration: ``probe_from_tracker @ tracker_from_reference
-            @ reference_from_phantom``).
-        frames: (F,) index of each frame in its recording.
-    """
-
-    phantom: PhantomDefinition
-    points_px: np.ndarray
-    probe_from_phantom: np.ndarray
-    frames: np.ndarray | None = None
-
-    def __post_init__(self):
-        pts = np.asarray(self.points_px, dtype=np.float64)
-        n_wires = len(self.phantom.wires)
-        if pts.ndim != 3 or pts.shape[1:] != (n_wires, 2):
-            raise ValueError(f"points_px: expected shape (frames, {n_wires}, 2), got {pts.shape}")
-        poses = np.asarray(self.probe_from_phantom, dtype=np.float64)
-        if poses.shape != (len(pts), 4, 4):
-            raise ValueError(f"probe_from_phantom: expected shape ({len(pts)}, 4, 4), "
-                             f"got {poses.shape}")
-        if not np.all(np.isfinite(poses)):
-            raise ValueError("probe_from_phantom: contains NaN or infinite values")
-        self.points_px = pts
-        self.probe_from_phantom = poses
-        self.frames = (np.arange(len(pts)) if self.frames is None
-                       else np.asarray(self.frames, dtype=int).reshape(-1))
-        if self.frames.shape != (len(pts),):
-            raise ValueError(f"frames: expected {len(pts)} indices, got {self.frames.shape[0]}")
-
-    def __len__(self) -> int:
-        return len(self.points_px)
-
-    def subset(self, index) -> WireObservations:
-        """The frames selected by ``index`` (a slice, mask or index array)."""
-        return WireObservations(self.phantom, self.points_px[index],
-                                self.probe_from_phantom[index], self.frames[index])
-
-    @property
-    def phantom_from_probe(self) -> np.ndarray:
-        """(F, 4, 4) inverses of :attr:`probe_from_phantom`."""
-        r = self.probe_from_phantom[:, :3, :3]
-        t = self.probe_from_phantom[:, :3, 3]
-        out = np.zeros_like(self.probe_from_phantom)
-        out[:, :3, :3] = np.transpose(r, (0, 2, 1))
-        out[:, :3, 3] = -np.einsum("fji,fj->fi", r, t)
-        out[:, 3, 3] = 1.0
-        return out
-
-    def middle_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Finite middle-wire pairs: ``(uv (N, 2), probe (N, 3), frame (N,), triple (N,))``.
-
-        ``probe`` is the similar-triangles point (seed 003 eq. 4) mapped into
-        the probe frame of its frame; ``frame`` indexes this object's frames.
-        """
-        image, phantom_pts = middle_wire_points(self.phantom, self.points_px)
-        probe = (np.einsum("fij,ftj->fti", self.probe_from_phantom[:, :3, :3], phantom_pts)
-                 + self.probe_from_phantom[:, None, :3, 3])
-        ok = np.all(np.isfinite(image), axis=2) & np.all(np.isfinite(probe), axis=2)
-        f, t = np.nonzero(ok)
-        return image[f, t], probe[f, t], f, t
-
-    def wire_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Finite wire points: ``(uv (N, 2), wire (N,), frame (N,))``."""
-        ok = np.all(np.isfinite(self.points_px), axis=2)
-        f, w = np.nonzero(ok)
-        return self.points_px[f, w], w, f
-
-    def frames_with_points(self) -> np.ndarray:
-        """Mask (F,) of frames where every wire was found."""
-        return np.all(np.isfinite(self.points_px), axis=(1, 2))
-
-
-def _wire_lines(phantom: PhantomDefinition) -> tuple[np.ndarray, np.ndarray]:
-    a = np.array([w.front for w in phantom.wires], dtype=np.float64)
-    d = np.array([w.back for w in phantom.wires], dtype=np.float64) - a
-    return a, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def _line_normals(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -196,49 +86,6 @@ def _line_normals(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     n1 = np.cross(d, e)
     n1 /= np.linalg.norm(n1, axis=1, keepdims=True)
     return n1, np.cross(d, n1)
-
-
-def _uv1(uv: np.ndarray) -> np.ndarray:
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    return np.column_stack([uv, np.zeros(len(uv)), np.ones(len(uv))])
-
-
-# ---- the transform --------------------------------------------------------------------------
-
-
-def complete_probe_from_image(x_axis, y_axis, origin) -> np.ndarray:
-    """4×4 from the images of the pixel axes and of pixel (0, 0), PLUS's way.
-
-    The third column is ``x × y`` normalised, times the mean length of ``x``
-    and ``y`` (so the z pixel is about as big as the in-plane ones).
-    """
-    x = np.asarray(x_axis, dtype=np.float64)
-    y = np.asarray(y_axis, dtype=np.float64)
-    z = np.cross(x, y)
-    nz = np.linalg.norm(z)
-    if not np.isfinite(nz) or nz <= 0:
-        raise ValueError("probe_from_image: the image axes are parallel or zero")
-    out = np.eye(4)
-    out[:3, 0], out[:3, 1] = x, y
-    out[:3, 2] = z / nz * 0.5 * (np.linalg.norm(x) + np.linalg.norm(y))
-    out[:3, 3] = origin
-    return out
-
-
-def _decompose(probe_from_image) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """``(rotation, translation, sx, sy)``: the nearest rigid part and the axis lengths."""
-    m = as_transform(probe_from_image, "probe_from_image")
-    sx, sy = float(np.linalg.norm(m[:3, 0])), float(np.linalg.norm(m[:3, 1]))
-    x, y = m[:3, 0] / sx, m[:3, 1] / sy
-    # polar decomposition of [x y]: the closest orthonormal pair
-    u, _, vt = np.linalg.svd(np.column_stack([x, y]), full_matrices=False)
-    xy = u @ vt
-    r = np.column_stack([xy[:, 0], xy[:, 1], np.cross(xy[:, 0], xy[:, 1])])
-    return r, m[:3, 3].copy(), sx, sy
-
-
-def _from_parameters(rotation, translation, sx, sy) -> np.ndarray:
-    return complete_probe_from_image(rotation[:, 0] * sx, rotation[:, 1] * sy, translation)
 
 
 # ---- solvers --------------------------------------------------------------------------------
@@ -265,7 +112,7 @@ def probe_from_image_svd(uv, probe_points, pixel_spacing) -> np.ndarray:
     image_mm = np.column_stack([uv[:, 0] * sx, uv[:, 1] * sy, np.zeros(len(uv))])
     reg = paired_point_registration(image_mm, pts)
     r = reg.transform[:3, :3]
-    return _from_parameters(r, reg.transform[:3, 3], sx, sy)
+    return compose_probe_from_image(r, reg.transform[:3, 3], sx, sy)
 
 
 def probe_from_image_linear(uv, probe_points, reject_sigma: float | None = 3.0,
@@ -340,8 +187,8 @@ def probe_from_image_five_wire(uv, phantom_from_probe, wire_points, wire_directi
                          "(too few wires or poses)")
     alpha, *_ = np.linalg.lstsq(mat, b, rcond=None)
     raw = complete_probe_from_image(alpha[0:3], alpha[3:6], alpha[6:9])
-    rot, trans, sx, sy = _decompose(raw)
-    return _from_parameters(rot, trans, sx, sy)
+    rot, trans, sx, sy = decompose_probe_from_image(raw)
+    return compose_probe_from_image(rot, trans, sx, sy)
 
 
 def probe_from_image_lm(initial, uv, *, probe_points=None, phantom_from_probe=None,
@@ -357,7 +204,7 @@ def probe_from_image_lm(initial, uv, *, probe_points=None, phantom_from_probe=No
     ``"huber"`` for robustness). Returns ``(matrix, info)`` with the cost and
     the number of function evaluations.
     """
-    rot0, t0, sx0, sy0 = _decompose(initial)
+    rot0, t0, sx0, sy0 = decompose_probe_from_image(initial)
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     if probe_points is not None:
         uv, target = _check_pairs(uv, probe_points)
@@ -399,7 +246,7 @@ def probe_from_image_lm(initial, uv, *, probe_points=None, phantom_from_probe=No
     rot = rot0 @ Rotation.from_rotvec(p[:3]).as_matrix()
     if not (p[6] > 0 and p[7] > 0):
         raise ValueError("lm: the fit gave a non-positive pixel spacing; check the start value")
-    out = _from_parameters(rot, p[3:6], p[6], p[7])
+    out = compose_probe_from_image(rot, p[3:6], p[6], p[7])
     return out, {"cost": float(sol.cost), "nfev": int(sol.nfev), "status": int(sol.status)}
 
 
@@ -501,7 +348,7 @@ def calibrate_probe(obs: WireObservations, method: str = "lm", *,
         used, rejected = int(keep.sum()), int((~keep).sum())
     elif method == "lm" and not has_n:
         # free wires only: start from seed 004's linear solution, fit the wire distances
-        a, d = _wire_lines(obs.phantom)
+        a, d = wire_lines(obs.phantom)
         poses = obs.phantom_from_probe[frame_w]
         m0 = probe_from_image_five_wire(uv_w, poses, a[wire], d[wire])
         m, info = probe_from_image_lm(m0, uv_w, phantom_from_probe=poses, wire_points=a[wire],
@@ -518,7 +365,7 @@ def calibrate_probe(obs: WireObservations, method: str = "lm", *,
             bad_frames = np.unique(frame[~keep])
             uv_w, wire, frame_w = obs.wire_points()
             sel = ~np.isin(frame_w, bad_frames)
-            a, d = _wire_lines(obs.phantom)
+            a, d = wire_lines(obs.phantom)
             m, info = probe_from_image_lm(
                 m0, uv_w[sel], phantom_from_probe=obs.phantom_from_probe[frame_w[sel]],
                 wire_points=a[wire[sel]], wire_directions=d[wire[sel]], loss=lm_loss)
@@ -527,196 +374,15 @@ def calibrate_probe(obs: WireObservations, method: str = "lm", *,
             raise ValueError(f"lm_residual: expected 'wires' or 'middle', got {lm_residual!r}")
         info["residual"] = lm_residual
     else:  # five-wire
-        a, d = _wire_lines(obs.phantom)
+        a, d = wire_lines(obs.phantom)
         m = probe_from_image_five_wire(uv_w, obs.phantom_from_probe[frame_w], a[wire], d[wire])
         used = len(uv_w)
     stats = pre3d(m, obs) if has_n else {"mean": np.nan, "std": np.nan, "n": 0}
-    _, _, sx, sy = _decompose(m)
+    _, _, sx, sy = decompose_probe_from_image(m)
     return ProbeCalibrationResult(m, method, (sx, sy), n_frames, used, rejected, stats, info)
 
 
-# ---- errors ---------------------------------------------------------------------------------
-
-
-def pre3d_errors(probe_from_image, uv, probe_points) -> np.ndarray:
-    """Per point ``|probe_from_image·(u, v, 0, 1) − probe point|`` (mm): PLUS's 3D error."""
-    m = as_transform(probe_from_image, "probe_from_image")
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    pts = np.asarray(probe_points, dtype=np.float64).reshape(-1, 3)
-    if len(uv) != len(pts):
-        raise ValueError(f"image and probe points: counts differ ({len(uv)} vs {len(pts)})")
-    return np.linalg.norm(_uv1(uv) @ m[:3].T - pts, axis=1)
-
-
-def best_fraction_stats(errors, fraction: float = 0.95) -> dict:
-    """``{"mean", "std", "n"}`` of the smallest ``round(fraction·n)`` errors (population std).
-
-    PLUS's PRE3D statistic (DEFAULT_ERROR_CONFIDENCE_INTERVAL = 0.95).
-    """
-    e = np.sort(np.asarray(errors, dtype=np.float64).reshape(-1))
-    e = e[np.isfinite(e)]
-    if e.size == 0:
-        return {"mean": float("nan"), "std": float("nan"), "n": 0}
-    best = e[: max(1, int(round(fraction * e.size)))]
-    return {"mean": float(best.mean()), "std": float(best.std()), "n": int(best.size)}
-
-
-def pre3d(probe_from_image, obs: WireObservations, fraction: float = 0.95) -> dict:
-    """PRE3D of ``obs``'s middle-wire points: ``{"mean", "std", "n"}`` (best ``fraction``)."""
-    uv, probe, _, _ = obs.middle_points()
-    return best_fraction_stats(pre3d_errors(probe_from_image, uv, probe), fraction)
-
-
-def _image_from_phantom(probe_from_image, obs: WireObservations) -> np.ndarray:
-    m = as_transform(probe_from_image, "probe_from_image")
-    image_from_probe = np.linalg.inv(m)
-    return np.einsum("ij,fjk->fik", image_from_probe, obs.probe_from_phantom)
-
-
-def wire_crossings(phantom: PhantomDefinition, image_from_phantom
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Where each wire's line crosses each image plane: ``(uv (F, W, 2), s (F, W))``.
-
-    ``image_from_phantom`` (F, 4, 4) maps phantom mm to image coordinates whose
-    third one is 0 on the image plane; ``s`` is the crossing's position along
-    the wire (0 at its front end, 1 at its back end). NaN where a wire is
-    parallel to the plane.
-    """
-    t = np.asarray(image_from_phantom, dtype=np.float64).reshape(-1, 4, 4)
-    front = np.array([w.front for w in phantom.wires], dtype=np.float64)
-    back = np.array([w.back for w in phantom.wires], dtype=np.float64)
-    f_img = np.einsum("fij,wj->fwi", t[:, :3, :3], front) + t[:, None, :3, 3]
-    b_img = np.einsum("fij,wj->fwi", t[:, :3, :3], back) + t[:, None, :3, 3]
-    dz = b_img[..., 2] - f_img[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(np.abs(dz) > 1e-12, -f_img[..., 2] / dz, np.nan)
-    return f_img[..., :2] + s[..., None] * (b_img[..., :2] - f_img[..., :2]), s
-
-
-def reprojection_errors_2d(probe_from_image, obs: WireObservations) -> np.ndarray:
-    """(F, W, 2) segmented minus predicted wire position (pixels), PLUS's IPE.
-
-    The prediction is where each wire crosses the image plane under the
-    calibration; NaN where the wire was not segmented or lies in the plane.
-    """
-    predicted, _ = wire_crossings(obs.phantom, _image_from_phantom(probe_from_image, obs))
-    return obs.points_px - predicted
-
-
-def ipe_per_wire(probe_from_image, obs: WireObservations) -> dict:
-    """Per wire name: ``{"mean_px": (2,), "std_px": (2,), "mean_norm_px"}`` of the 2D error."""
-    err = reprojection_errors_2d(probe_from_image, obs)
-    out = {}
-    for w, wire in enumerate(obs.phantom.wires):
-        e = err[:, w]
-        e = e[np.all(np.isfinite(e), axis=1)]
-        if len(e) == 0:
-            continue
-        out[wire.name] = {"mean_px": e.mean(axis=0).tolist(), "std_px": e.std(axis=0).tolist(),
-                          "mean_norm_px": float(np.linalg.norm(e, axis=1).mean()), "n": len(e)}
-    return out
-
-
-def _reconstruct_in_phantom(probe_from_image, obs: WireObservations) -> np.ndarray:
-    """(F, W, 3) every segmented point mapped into the phantom frame (NaN where missing)."""
-    m = as_transform(probe_from_image, "probe_from_image")
-    phantom_from_image = np.einsum("fij,jk->fik", obs.phantom_from_probe, m)
-    p = obs.points_px
-    return (np.einsum("fij,fwj->fwi", phantom_from_image[:, :3, :2], p)
-            + phantom_from_image[:, None, :3, 3])
-
-
-def wire_distance_errors(probe_from_image, obs: WireObservations) -> np.ndarray:
-    """(F, W) seed 004's e_d: distance (mm) of each reconstructed point to its wire."""
-    x = _reconstruct_in_phantom(probe_from_image, obs)
-    a, d = _wire_lines(obs.phantom)
-    v = x - a[None]
-    perp = v - np.einsum("fwi,wi->fw", v, d)[..., None] * d[None]
-    return np.linalg.norm(perp, axis=2)
-
-
-def wire_angle_errors(probe_from_image, obs: WireObservations) -> np.ndarray:
-    """(W,) seed 004's e_θ (degrees): line fitted to each wire's reconstructed points vs the wire.
-
-    NaN for a wire with fewer than 3 points or whose points do not spread
-    along it (the fitted direction is then undefined).
-    """
-    x = _reconstruct_in_phantom(probe_from_image, obs)
-    _, d = _wire_lines(obs.phantom)
-    out = np.full(len(d), np.nan)
-    for w in range(len(d)):
-        p = x[:, w]
-        p = p[np.all(np.isfinite(p), axis=1)]
-        if len(p) < 3:
-            continue
-        _, s, vt = np.linalg.svd(p - p.mean(axis=0), full_matrices=False)
-        if s[0] < 1e-6 or (len(s) > 1 and s[1] > 0.5 * s[0]):
-            continue
-        out[w] = float(np.degrees(np.arccos(np.clip(abs(vt[0] @ d[w]), 0.0, 1.0))))
-    return out
-
-
-def seed004_wire_errors(probe_from_image, obs: WireObservations) -> list[dict]:
-    """Seed 004's Table 1, one dict per wire: e_d max/min/mean (mm) and e_θ (degrees)."""
-    ed = wire_distance_errors(probe_from_image, obs)
-    eth = wire_angle_errors(probe_from_image, obs)
-    rows = []
-    for w, wire in enumerate(obs.phantom.wires):
-        e = ed[:, w][np.isfinite(ed[:, w])]
-        if len(e) == 0:
-            continue
-        rows.append({"wire": wire.name, "e_d_max": float(e.max()), "e_d_min": float(e.min()),
-                     "e_d_mean": float(e.mean()), "e_theta_deg": float(eth[w]), "n": len(e)})
-    return rows
-
-
-def calibration_reproducibility(transforms, image_points_px) -> np.ndarray:
-    """Seed 003 Table I (Carbajal's CR): per image point, mean distance of its mapping by each
-    calibration from the mean mapping (mm).
-
-    ``transforms``: (K, 4, 4) calibrations of the same probe; ``image_points_px``:
-    (P, 2) pixels (the image centre and corners in Table I).
-    """
-    ms = np.asarray(transforms, dtype=np.float64)
-    if ms.ndim != 3 or ms.shape[1:] != (4, 4) or len(ms) < 2:
-        raise ValueError(f"transforms: expected (K >= 2, 4, 4), got shape {ms.shape}")
-    p = _uv1(image_points_px)
-    mapped = np.einsum("kij,pj->kpi", ms[:, :3], p)             # (K, P, 3)
-    return np.linalg.norm(mapped - mapped.mean(axis=0), axis=2).mean(axis=0)
-
-
-def point_reconstruction_accuracy(probe_from_image, obs: WireObservations) -> float:
-    """Seed 003 Table II (PRA): mean distance (mm) of ``obs``'s middle-wire points reconstructed
-    by the calibration from their phantom positions (all points, no trimming)."""
-    uv, probe, _, _ = obs.middle_points()
-    if len(uv) == 0:
-        return float("nan")
-    return float(pre3d_errors(probe_from_image, uv, probe).mean())
-
-
-def compare_probe_calibrations(a, b, image_size=None) -> dict:
-    """How far two pixel→probe transforms are apart.
-
-    ``rotation_deg``: angle between their nearest rotations; ``translation_mm``:
-    distance between the images of pixel (0, 0); ``spacing_diff``: difference of
-    the pixel sizes; with ``image_size = (cols, rows)`` also ``max_point_mm`` and
-    ``mean_point_mm`` over the image's corners and centre.
-    """
-    ra, ta, sxa, sya = _decompose(a)
-    rb, tb, sxb, syb = _decompose(b)
-    rel = orthonormalize(ra @ rb.T)
-    out = {"rotation_deg": float(np.degrees(np.linalg.norm(Rotation.from_matrix(rel).as_rotvec()))),
-           "translation_mm": float(np.linalg.norm(ta - tb)),
-           "spacing_diff_mm": [sxa - sxb, sya - syb]}
-    if image_size is not None:
-        w, h = image_size
-        pts = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [(w - 1) / 2, (h - 1) / 2]])
-        pa = _uv1(pts) @ as_transform(a)[:3].T
-        pb = _uv1(pts) @ as_transform(b)[:3].T
-        dist = np.linalg.norm(pa - pb, axis=1)
-        out["max_point_mm"] = float(dist.max())
-        out["centre_mm"] = float(dist[-1])
-    return out
+# ---- phantom registration -------------------------------------------------------------------
 
 
 def register_phantom(phantom: PhantomDefinition, measured, names=None) -> PointRegistration:
@@ -738,4 +404,3 @@ def register_phantom(phantom: PhantomDefinition, measured, names=None) -> PointR
     if measured.shape != model.shape:
         raise ValueError(f"measured divots: expected shape {model.shape}, got {measured.shape}")
     return paired_point_registration(model, measured)
-

@@ -16,7 +16,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from calib.frames import FrameGraph
-from calib.io._atomic import atomic_path, atomic_write
+from calib.io.atomic import atomic_path, atomic_write
 from calib.io.images import read_image as _read_image
 from calib.io.markups import read_markups
 from calib.transforms import as_points

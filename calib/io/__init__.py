@@ -7,7 +7,7 @@ matrices (see :mod:`calib.io.transform_files` for how they map to ITK and
 writer writes to a temporary name and renames, so no file is left half-written.
 """
 
-from calib.io._atomic import atomic_path, atomic_write
+from calib.io.atomic import atomic_path, atomic_write
 from calib.io.describe import describe_file
 from calib.io.errors import FileFormatError, SequenceFormatError
 from calib.io.markups import MARKUPS_SCHEMA, read_markups, write_markups
@@ -15,6 +15,7 @@ from calib.io.plus_config import (
     PlusCalibrationFrame,
     PlusCalibrationResult,
     PlusConfig,
+    load_image_to_probe,
     read_plus_calibration_result,
     read_plus_config,
 )
@@ -53,6 +54,7 @@ __all__ = [
     "PlusCalibrationFrame",
     "PlusCalibrationResult",
     "PlusConfig",
+    "load_image_to_probe",
     "read_plus_calibration_result",
     "read_plus_config",
     "SEQUENCE_SUFFIXES",

@@ -14,10 +14,11 @@ import SimpleITK as sitk
 
 from calib.io.errors import FileFormatError
 from calib.io.markups import read_markups
+from calib.io.phantom_files import load_phantom
 from calib.io.plus_config import _parse_xml, read_plus_calibration_result, read_plus_config
-from calib.io.sequence import _open_reader, _read_header
+from calib.io.sequence_header import _open_reader, _read_header
 from calib.io.transform_files import is_itk_transform_file, read_transform, read_transforms_json
-from calib.phantom import PhantomDefinition, load_phantom
+from calib.phantom import PhantomDefinition
 from calib.transforms import is_rigid, rotation_error
 
 __all__ = ["describe_file"]

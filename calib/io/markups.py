@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.io._atomic import atomic_write
+from calib.io.atomic import atomic_write
 from calib.io.errors import FileFormatError
 from calib.transforms import as_points
 

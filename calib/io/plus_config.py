@@ -36,6 +36,7 @@ from calib.phantom import Landmark, PhantomDefinition, Wire, WirePattern
 from calib.transforms import as_transform, invert
 
 __all__ = [
+    "load_image_to_probe",
     "PlusConfig",
     "PlusCalibrationFrame",
     "PlusCalibrationResult",
@@ -404,3 +405,15 @@ def read_plus_calibration_result(path) -> PlusCalibrationResult:
         calibration_frames=calibration,
         raw=root,
     )
+
+
+def load_image_to_probe(path) -> np.ndarray:
+    """``probe_from_image`` from a 4×4 file (text, JSON, ITK) or a PLUS configuration XML."""
+    from calib.io.transform_files import read_transform
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--image-to-probe {path}: no such file")
+    if path.suffix.lower() == ".xml":
+        return read_plus_config(path).get("Probe", "Image")
+    return read_transform(path)

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from calib.io._atomic import atomic_path, atomic_write
+from calib.io.atomic import atomic_path, atomic_write
 from calib.io.errors import FileFormatError
 from calib.transforms import as_transform, check_rigid, euler_from_transform, invert
 

@@ -11,11 +11,13 @@ and runs marching cubes. One module per step:
 - :mod:`.alignment` — NCC slice alignment with bounded drift;
 - :mod:`.segmentation` — the eq. 4–5 contour, echo ridge, bone masks, baselines;
 - :mod:`.compounding` — PLUS-style freehand compounding (nearest/linear, mean);
+- :mod:`.volume` — a tracked sequence's chain and its compounded volume;
 - :mod:`.surface` — marching cubes, smoothing, decimation, mesh files, picture;
 - :mod:`.pipeline` — the whole job with per-stage timings;
 - :mod:`.batch` — many scans in local processes or on a Dask cluster;
-- :mod:`.commands` — ``usnav reconstruct femur | volume | batch``;
-- :mod:`.bench` — ``usnav bench femur``.
+
+The commands (``usnav reconstruct``) are in :mod:`fusion.cli.reconstruct`,
+the benchmark (``usnav bench femur``) in :mod:`fusion.bench.reconstruction`.
 """
 
 from fusion.reconstruction.alignment import align_sweep, ncc_shift
@@ -36,6 +38,7 @@ from fusion.reconstruction.pipeline import (
     write_femur_outputs,
 )
 from fusion.reconstruction.segmentation import ContourSettings, echo_ridge, segment_stack
+from fusion.reconstruction.volume import image_to_reference, reconstruct_volume
 
 __all__ = [
     "align_sweep",
@@ -57,4 +60,6 @@ __all__ = [
     "ContourSettings",
     "echo_ridge",
     "segment_stack",
+    "image_to_reference",
+    "reconstruct_volume",
 ]

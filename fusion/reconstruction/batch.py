@@ -34,8 +34,8 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from calib.benchmarking import markdown_table
-from calib.io._atomic import atomic_write
+from calib.io.atomic import atomic_write
+from calib.io.tables import markdown_table
 
 __all__ = ["ScanJob", "read_manifest", "run_scan", "run_batch", "summary_table",
            "write_summary", "DASK_TOPIC"]
@@ -180,8 +180,7 @@ def _is_done(job: ScanJob) -> bool:
 
 
 def _reconstruct_into(job: ScanJob, row: dict, emit) -> None:
-    from calib.io import read_sequence
-    from fusion.reconstruction.commands import load_image_to_probe
+    from calib.io import load_image_to_probe, read_sequence
     from fusion.reconstruction.pipeline import FemurSettings, reconstruct_femur, write_femur_outputs
 
     emit("read")

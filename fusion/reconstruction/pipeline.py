@@ -34,13 +34,12 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from calib.io._atomic import atomic_path, atomic_write
+from calib.io.atomic import atomic_path, atomic_write
 from fusion.reconstruction.alignment import align_sweep, offset_transforms
 from fusion.reconstruction.compounding import (
     VolumeGrid,
     compound,
     fill_holes,
-    sequence_transforms,
 )
 from fusion.reconstruction.denoising import RayleighTVDenoiser, multilook
 from fusion.reconstruction.segmentation import (
@@ -58,6 +57,7 @@ from fusion.reconstruction.surface import (
     surface_distances,
     write_mesh,
 )
+from fusion.reconstruction.volume import image_to_reference
 
 __all__ = [
     "STAGES",
@@ -149,34 +149,6 @@ class FemurResult:
 def _jsonable_settings(settings: FemurSettings) -> dict:
     d = asdict(settings)
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
-
-
-def image_to_reference(seq, probe_from_image=None, reference: str = "Tracker"
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame ``reference_from_image`` (N, 4, 4) and the mask of frames with a valid pose.
-
-    ``probe_from_image`` (PLUS's Image→Probe, 4×4 with the pixel spacing)
-    completes the chain ``reference ← … ← Probe ← Image``; without it the
-    sequence must hold an ``ImageTo…`` transform itself.
-    """
-    if len(seq) == 0:
-        raise ValueError("sequence: it has no frames (empty sequence)")
-    if probe_from_image is None:
-        try:
-            m, valid = sequence_transforms(seq, reference, "Image")
-        except ValueError as exc:
-            raise ValueError(f"{exc}; give the Image→Probe calibration (--image-to-probe)"
-                             ) from None
-    else:
-        p = np.asarray(probe_from_image, dtype=np.float64)
-        if p.shape != (4, 4) or not np.all(np.isfinite(p)):
-            raise ValueError(f"image-to-probe: expected a finite 4×4 matrix, got shape {p.shape}")
-        m, valid = sequence_transforms(seq, reference, "Probe")
-        m = m @ p
-    if not valid.any():
-        raise ValueError(f"sequence: none of its {len(seq)} frames has a valid pose "
-                         f"(frames without poses)")
-    return m, valid
 
 
 def _notify(progress: Progress | None, stage: str, done: int, total: int) -> None:

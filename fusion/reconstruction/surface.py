@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.io._atomic import atomic_path, full_suffix
+from calib.io.atomic import atomic_path, full_suffix
 from fusion.reconstruction.compounding import VolumeGrid
 
 __all__ = [

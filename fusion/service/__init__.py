@@ -14,9 +14,12 @@ planned target are in the puncture robot's base (eq. 1/8).
 - :mod:`.store` — the SQLite record of every request and result;
 - :mod:`.engine` — warm start, the transform chain, newest frame wins;
 - :mod:`.registration` — the registration interface and its MRF implementation;
-- :mod:`.service` — all of it together (:class:`RegistrationService`);
-- :mod:`.simulate` — a simulated case with ground truth (tests, benchmark);
-- :mod:`.commands` — ``usnav serve``, ``usnav session``, ``usnav bench service``.
+- :mod:`.service` — all of it together (:class:`RegistrationService`).
+
+Elsewhere, by kind: the simulated case with ground truth is
+:mod:`fusion.phantoms.service_case`, the commands ``usnav serve`` and
+``usnav session`` are :mod:`fusion.cli.service`, ``usnav bench service`` is
+:mod:`fusion.bench.service`.
 """
 
 from fusion.service.service import RegistrationService

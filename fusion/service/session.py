@@ -42,7 +42,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from calib.io import read_markups, read_transforms_json, write_markups, write_transforms_json
-from calib.io._atomic import atomic_path, atomic_write
+from calib.io.atomic import atomic_path, atomic_write
 from calib.transforms import as_points, check_rigid
 from fusion.service.protocol import DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT
 from fusion.service.registration import search_settings

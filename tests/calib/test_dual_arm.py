@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from calib.dual_arm import check_asymmetric, dual_arm_calibration
-from calib.simulation import simulate_dual_arm
+from calib.sim.tracking import simulate_dual_arm
 from calib.transforms import rotation_error, translation_error
 
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from calib import hand_eye as he
-from calib.simulation import simulate_hand_eye, simulate_trajectory_hand_eye
+from calib.sim.tracking import simulate_hand_eye, simulate_trajectory_hand_eye
 from calib.transforms import invert, rotation_error, translation_error
 
 CV_METHODS = [*he.HAND_EYE_METHODS, *he.ROBOT_WORLD_METHODS]

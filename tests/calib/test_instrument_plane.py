@@ -8,7 +8,7 @@ from calib.instrument_plane import (
     instrument_plane_errors,
     predict_blobs,
 )
-from calib.simulation import simulate_instrument_plane
+from calib.sim.tracking import simulate_instrument_plane
 from calib.transforms import make_transform, rotation_error, translation_error
 
 

@@ -13,7 +13,7 @@ from calib.phantoms_builtin import (
     seed003_multilayer,
     seed004_five_wire,
 )
-from calib.ultrasound_sim import GEOMETRIES, simulate_recording
+from calib.sim.ultrasound import GEOMETRIES, simulate_recording
 
 
 def _true_middle_points(rec):

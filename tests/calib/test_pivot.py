@@ -11,7 +11,7 @@ from calib.pivot import (
     pivot_sphere,
     rigid_fit_batch,
 )
-from calib.simulation import simulate_pivot
+from calib.sim.tracking import simulate_pivot
 
 
 @pytest.mark.parametrize("method", ["algebraic", "sphere", "robust"])

@@ -5,7 +5,7 @@ import pytest
 
 from calib.io.sequence import TrackedSequence, write_sequence
 from calib.pose_table import pair_poses, parse_point, read_points, read_poses, read_table
-from calib.simulation import simulate_hand_eye
+from calib.sim.tracking import simulate_hand_eye
 from calib.transforms import quaternion_from_transform, rotvec_from_transform
 
 
@@ -84,7 +84,7 @@ def test_sequence_transform_computed_and_invalid_frames_skipped(tmp_path, poses)
 
 def test_points(tmp_path):
     assert np.allclose(parse_point("-1.5, 2 ,3e1"), [-1.5, 2.0, 30.0])
-    with pytest.raises(ValueError, match="P1: '1,2' is not three finite numbers"):
+    with pytest.raises(ValueError, match="P1: expected three numbers, got 2"):
         parse_point("1,2", "P1")
     path = tmp_path / "p.json"
     path.write_text(json.dumps({"points": [[0, 0, 1], [0, 0, 0], [1, 0, 0]]}))

@@ -6,31 +6,33 @@ import pytest
 from calib.phantoms_builtin import fcal_1_2, seed003_multilayer, seed004_five_wire
 from calib.probe_calibration import (
     METHODS,
-    WireObservations,
-    best_fraction_stats,
     calibrate_probe,
-    calibration_reproducibility,
-    compare_probe_calibrations,
-    ipe_per_wire,
     pixel_spacing_from_phantom,
-    point_reconstruction_accuracy,
-    pre3d,
     probe_from_image_lm,
     probe_from_image_svd,
     register_phantom,
+)
+from calib.probe_errors import (
+    best_fraction_stats,
+    calibration_reproducibility,
+    compare_probe_calibrations,
+    ipe_per_wire,
+    point_reconstruction_accuracy,
+    pre3d,
     reprojection_errors_2d,
     seed004_wire_errors,
     wire_angle_errors,
     wire_distance_errors,
 )
-from calib.transforms import make_transform, rotation_z, transform_from_euler
-from calib.ultrasound_sim import (
+from calib.probe_observations import WireObservations
+from calib.sim.ultrasound import (
     GEOMETRIES,
     ImageGeometry,
     TrackingNoise,
     default_probe_from_image,
     simulate_recording,
 )
+from calib.transforms import make_transform, rotation_z, transform_from_euler
 
 FCAL = GEOMETRIES["fcal"]
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from calib.simulation import simulate_four_posture, simulate_three_point_tcp
+from calib.sim.tracking import simulate_four_posture, simulate_three_point_tcp
 from calib.tcp import tcp_four_posture, tcp_from_three_points
 from calib.transforms import apply, invert, rotation_error, translation_error
 

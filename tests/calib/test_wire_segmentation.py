@@ -4,12 +4,14 @@ import numpy as np
 import pytest
 
 from calib.phantoms_builtin import fcal_1_2, seed003_multilayer, seed004_five_wire
-from calib.ultrasound_sim import GEOMETRIES, Artefacts, simulate_recording
-from calib.wire_segmentation import (
+from calib.sim.ultrasound import GEOMETRIES, Artefacts, simulate_recording
+from calib.wire_detection import (
     SegmentationSettings,
-    WireSegmenter,
     detect_dots_morphology,
     detect_dots_seed003,
+)
+from calib.wire_segmentation import (
+    WireSegmenter,
     find_pattern_lines,
     pattern_layout,
 )

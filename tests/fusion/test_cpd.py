@@ -7,6 +7,9 @@ import torch
 
 from calib import transforms as tf
 from fusion import cpd
+from fusion.cpd.engine import _Engine
+from fusion.cpd.pycpd_adapter import _run_pycpd
+from fusion.cpd.registration import _split
 
 
 def _cloud(rng, n=300):
@@ -72,8 +75,8 @@ def test_fixed_scale_matches_pycpd_with_the_exact_variance_update(pair):
     assert ours.sigma2 == pytest.approx(ref.sigma2, rel=1e-3)
     assert tf.pose_error(ours.fixed_from_moving, truth)[1] < 0.1
     try:
-        own, *_ = cpd._run_pycpd(fixed, moving, init, False, 0.1, None, 200, 1e-9, None,
-                                 exact_variance=False)
+        own, *_ = _run_pycpd(fixed, moving, init, False, 0.1, None, 200, 1e-9, None,
+                             exact_variance=False)
     except ValueError as exc:
         assert "diverged" in str(exc)
     else:
@@ -105,8 +108,8 @@ def test_chunked_and_truncated_e_steps_equal_the_dense_one(rng):
     assert _max_diff(cut.fixed_from_moving, dense.fixed_from_moving, moving) < 1e-6
     assert cut.log_likelihood == pytest.approx(dense.log_likelihood, rel=1e-10)
     # ... and the truncated pass really ran (blocks were skipped once sigma was small).
-    eng = cpd._Engine(fixed, moving, 0.1, torch.device("cpu"), torch.float64, 2**26, True)
-    r, t, s = cpd._split(dense.fixed_from_moving)
+    eng = _Engine(fixed, moving, 0.1, torch.device("cpu"), torch.float64, 2**26, True)
+    r, t, s = _split(dense.fixed_from_moving)
     eng.e_step(r, t - 0.0, s, dense.sigma2)
     assert eng.block_steps == 1
 

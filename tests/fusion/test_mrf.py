@@ -8,7 +8,8 @@ import SimpleITK as sitk
 import torch
 
 from fusion import mrf
-from fusion.slice_pairs import make_synthetic_pair
+from fusion.mrf.levels import _Problem
+from fusion.phantoms.slice_pairs import make_synthetic_pair
 
 torch.set_num_threads(1)
 
@@ -163,9 +164,9 @@ def test_the_screen_runs_where_the_start_misses_the_volume(pair):
     centre = np.append(img.points(idx).mean(axis=0), 0.0)
     start = pair.params + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 60.0])  # 60 mm off the plane
     half_width = np.array([0.3, 0.3, 0.3, 70.0, 70.0, 70.0])
-    problem = mrf._Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], "ncc",
-                           slicing.MIN_OVERLAP, start - half_width, start + half_width,
-                           centre, mrf.search_frame(start, centre))
+    problem = _Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], "ncc",
+                       slicing.MIN_OVERLAP, start - half_width, start + half_width,
+                       centre, mrf.search_frame(start, centre))
     z0 = np.concatenate([start[:3], np.zeros(3)])
     assert not np.isfinite(problem.cost(z0))
     screen = mrf.LevelSettings(1, 0.1, 1.0, global_candidates=256, global_keep=4,
@@ -224,7 +225,7 @@ def test_bad_input_gets_clear_errors(pair):
 def test_prepare_volume_follows_the_preset_factors_and_axes():
     from dataclasses import replace
 
-    from fusion.slice_pairs import make_synthetic_pair
+    from fusion.phantoms.slice_pairs import make_synthetic_pair
 
     pair = make_synthetic_pair(seed=1)
     levels = mrf.prepare_volume(pair.us3d, "fast", "cpu")

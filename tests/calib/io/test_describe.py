@@ -13,14 +13,8 @@ from calib.io import (
     write_sequence,
     write_transforms_json,
 )
-from calib.phantom import (
-    Landmark,
-    PhantomDefinition,
-    Wire,
-    WirePattern,
-    save_phantom_json,
-    save_phantom_yaml,
-)
+from calib.io.phantom_files import save_phantom_json, save_phantom_yaml
+from calib.phantom import Landmark, PhantomDefinition, Wire, WirePattern
 from calib.transforms import make_transform, rotation_z
 
 

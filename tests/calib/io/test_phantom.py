@@ -6,18 +6,14 @@ import numpy as np
 import pytest
 
 from calib.io import FileFormatError
-from calib.phantom import (
-    Landmark,
-    PhantomDefinition,
-    Wire,
-    WirePattern,
+from calib.io.phantom_files import (
     load_phantom,
     load_phantom_json,
     load_phantom_yaml,
-    phantom_to_dict,
     save_phantom_json,
     save_phantom_yaml,
 )
+from calib.phantom import Landmark, PhantomDefinition, Wire, WirePattern, phantom_to_dict
 
 
 def _nwire(offset_z, first):

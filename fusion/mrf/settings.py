@@ -1,0 +1,157 @@
+"""Search settings of the 2D US – 3D US registration (seed 003 §IV-C, Algorithm 1).
+
+:class:`LevelSettings` holds one pyramid level's parameters of Algorithm 1
+(label radii ρ, iterations N, patience C) and of the additions of the ``fast``
+preset (pixel subsets, the screen of the prior box, Levenberg–Marquardt steps,
+hypotheses kept); :class:`SearchSettings` a whole search (labels per node
+``k``, shrink λ, the levels); :data:`PRESETS` the named searches ``paper``
+and ``fast`` (see :mod:`fusion.mrf`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from fusion import slicing
+
+__all__ = [
+    "LevelSettings",
+    "SearchSettings",
+    "PRESETS",
+    "SIMILARITIES",
+    "MAX_LABELS",
+    "DEFAULT_MAX_MOTION",
+    "resolve_settings",
+    "with_levels",
+]
+
+SIMILARITIES = ("ssd", "ncc")
+MAX_LABELS = 11  # k⁶ labellings are enumerated: 11⁶ ≈ 1.8 million
+# Prior (seed 003 §IV-C): labels stay within this of the start, per parameter.
+# 20 mm covers the largest liver excursion of seed 003 eq. 7 (|a| = |(15, 7.5, 10)|
+# = 19.5 mm); 0.6 rad is the largest rotation deviation of its §V-B protocol.
+DEFAULT_MAX_MOTION = (0.6, 20.0)
+
+
+@dataclass(frozen=True)
+class LevelSettings:
+    """Search settings of one pyramid level.
+
+    ``factor``: reduction of image and volume (4 = sampling rate 1/4).
+    ``rotation_radius`` (rad), ``translation_radius`` (mm): initial label
+    radii ρ. ``max_iterations`` N and ``patience`` C of Algorithm 1 (0
+    iterations: no MRF at this level). ``pixels``: fan pixels used (None =
+    all). ``min_radius_voxels``: also stop once the translation radius is below
+    this fraction of the level's voxel (0 = never, as the paper).
+    ``refine_iterations``: Levenberg–Marquardt steps after the MRF (0 = none).
+    ``global_candidates``: Sobol points screened over the prior box before the
+    local search (0 = none); ``global_keep`` of them (and the start) are refined.
+    ``keep``: hypotheses this level hands to the next, the best by its cost
+    (1 = a single search path, as the paper); those the last level keeps are
+    judged by the similarity on every fan pixel at full resolution.
+    """
+
+    factor: int
+    rotation_radius: float
+    translation_radius: float
+    max_iterations: int = 200
+    patience: int = 30
+    pixels: int | None = None
+    min_radius_voxels: float = 0.0
+    refine_iterations: int = 0
+    global_candidates: int = 0
+    global_keep: int = 8
+    keep: int = 1
+
+    def radii(self) -> np.ndarray:
+        return np.array([self.rotation_radius] * 3 + [self.translation_radius] * 3)
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    """A whole search: labels per node ``k``, shrink factor λ, and the pyramid levels."""
+
+    name: str
+    labels: int
+    shrink: float
+    levels: tuple[LevelSettings, ...]
+    min_overlap: float = slicing.MIN_OVERLAP
+    pivot: str = "fan"
+    volume_axes: tuple[int, ...] = (0, 1, 2)  # volume axes the coarse levels reduce
+
+    def check(self) -> SearchSettings:
+        k = self.labels
+        if not isinstance(k, int | np.integer) or isinstance(k, bool):
+            raise ValueError(f"labels: expected an integer number of labels per node, got {k!r}")
+        if k < 2:
+            raise ValueError(f"labels: a label space needs at least 2 labels per node, got {k}")
+        if k > MAX_LABELS:
+            raise ValueError(f"labels: at most {MAX_LABELS} per node (the exact minimiser "
+                             f"enumerates k^6 labellings), got {k}")
+        if not (0.0 <= self.shrink < 1.0):
+            raise ValueError(f"shrink: λ must lie in [0, 1), got {self.shrink}")
+        if not (0.0 < self.min_overlap <= 1.0):
+            raise ValueError(f"min_overlap: expected a fraction in (0, 1], got {self.min_overlap}")
+        if self.pivot not in ("fan", "origin"):
+            raise ValueError(f"pivot: expected 'fan' or 'origin', got {self.pivot!r}")
+        if not self.levels:
+            raise ValueError("levels: a search needs at least one pyramid level")
+        slicing._check_axes(self.volume_axes)
+        for i, lv in enumerate(self.levels):
+            where = f"level {i + 1}"
+            if not isinstance(lv.factor, int | np.integer) or lv.factor < 1:
+                raise ValueError(f"{where}: factor must be a positive integer, got {lv.factor!r}")
+            for label, r in (("rotation_radius", lv.rotation_radius),
+                             ("translation_radius", lv.translation_radius)):
+                if not math.isfinite(r) or r < 0:
+                    raise ValueError(f"{where}: {label} must be a non-negative number, got {r}")
+            if lv.max_iterations < 0 or lv.patience < 1 or lv.refine_iterations < 0:
+                raise ValueError(f"{where}: iterations must be ≥ 0 and patience ≥ 1")
+            if lv.global_candidates > 0 and lv.max_iterations > 0:
+                raise ValueError(f"{where}: a level screens the box (global_candidates) or "
+                                 "runs the MRF search (max_iterations), not both")
+            if lv.global_candidates < 0 or lv.global_keep < 1 or lv.keep < 1:
+                raise ValueError(f"{where}: global_candidates must be ≥ 0, global_keep and "
+                                 "keep ≥ 1")
+            if lv.pixels is not None and lv.pixels < 16:
+                raise ValueError(f"{where}: pixels must be None (all) or at least 16, "
+                                 f"got {lv.pixels}")
+        return self
+
+
+_PAPER_RADII = ((4, 0.2, 5.0), (2, 0.15, 3.0), (1, 0.1, 1.0))
+
+PRESETS: dict[str, SearchSettings] = {
+    "paper": SearchSettings(
+        "paper", labels=5, shrink=0.1,
+        levels=tuple(LevelSettings(f, r, t, max_iterations=200, patience=30)
+                     for f, r, t in _PAPER_RADII)),
+    "fast": SearchSettings(
+        "fast", labels=5, shrink=0.1,
+        levels=(LevelSettings(8, 0.2, 5.0, max_iterations=0, pixels=800, refine_iterations=10,
+                              global_candidates=4096, global_keep=32, keep=8),
+                LevelSettings(4, 0.2, 5.0, max_iterations=0, pixels=2000,
+                              refine_iterations=10, keep=3),
+                LevelSettings(2, 0.15, 3.0, max_iterations=0, pixels=2000,
+                              refine_iterations=10, keep=2),
+                LevelSettings(1, 0.1, 1.0, max_iterations=0, pixels=8000,
+                              refine_iterations=10, keep=2))),
+}
+
+
+def resolve_settings(preset) -> SearchSettings:
+    """The checked :class:`SearchSettings` of a preset name or of a given search."""
+    if isinstance(preset, SearchSettings):
+        return preset.check()
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+    return PRESETS[preset].check()
+
+
+def with_levels(preset: str, **changes) -> SearchSettings:
+    """A preset with every level's fields changed, e.g. ``with_levels("paper", pixels=2000)``."""
+    base = resolve_settings(preset)
+    return replace(base, levels=tuple(replace(lv, **changes) for lv in base.levels))

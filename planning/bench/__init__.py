@@ -1,0 +1,1 @@
+"""Benchmarks of the planning layer (``usnav bench puncture``)."""

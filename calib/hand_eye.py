@@ -53,6 +53,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from calib import choices
 from calib.pose_sets import (
     as_pose_stack,
     check_rotation_spread,
@@ -75,19 +76,14 @@ __all__ = [
     "split_trajectory",
 ]
 
-HAND_EYE_METHODS = {
-    "tsai": cv2.CALIB_HAND_EYE_TSAI,
-    "park": cv2.CALIB_HAND_EYE_PARK,
-    "horaud": cv2.CALIB_HAND_EYE_HORAUD,
-    "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
-    "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS,
-}
-ROBOT_WORLD_METHODS = {
-    "shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH,
-    "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI,
-}
-ALL_METHODS = (*HAND_EYE_METHODS, *ROBOT_WORLD_METHODS, "trajectory")
-SETUPS = ("eye-to-hand", "eye-in-hand")
+# the names are calib.choices' (the command line lists them without loading OpenCV):
+# "tsai" is cv2.CALIB_HAND_EYE_TSAI, "shah" cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, ...
+HAND_EYE_METHODS = {name: getattr(cv2, f"CALIB_HAND_EYE_{name.upper()}")
+                    for name in choices.HAND_EYE_METHODS}
+ROBOT_WORLD_METHODS = {name: getattr(cv2, f"CALIB_ROBOT_WORLD_HAND_EYE_{name.upper()}")
+                       for name in choices.ROBOT_WORLD_METHODS}
+ALL_METHODS = choices.ALL_HAND_EYE_METHODS
+SETUPS = choices.HAND_EYE_SETUPS
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ simulator and ``usnav calibrate probe --phantom fcal-1.2`` need no data folder.
 
 from __future__ import annotations
 
+from calib.choices import BUILTIN_PHANTOM_NAMES
 from calib.phantom import (
     FREE_WIRES,
     MULTI_NWIRE,
@@ -152,12 +153,10 @@ def seed004_five_wire() -> PhantomDefinition:
     )
 
 
-BUILTIN_PHANTOMS = {
-    "fcal-1.2": fcal_1_2,
-    "fcal-2.0": fcal_2_0,
-    "seed003-multilayer": seed003_multilayer,
-    "seed004-five-wire": seed004_five_wire,
-}
+# the names are calib.choices' (the command line lists them without loading numpy)
+BUILTIN_PHANTOMS = dict(zip(BUILTIN_PHANTOM_NAMES,
+                            (fcal_1_2, fcal_2_0, seed003_multilayer, seed004_five_wire),
+                            strict=True))
 
 
 def builtin_phantom(name: str) -> PhantomDefinition:

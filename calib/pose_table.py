@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.io.errors import FileFormatError
+from calib.io.errors import FileFormatError, require_file
 from calib.io.numbers import parse_numbers
 from calib.transforms import invert, transform_from_quaternion, transform_from_rotvec
 
@@ -142,9 +142,7 @@ def read_table(path, columns: tuple[int, ...] | None = None, what: str = "rows")
     the row (1-based, as an editor shows it) when a row is not numbers or has
     the wrong length.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(path, "no such file")
+    path = require_file(path)
     text = path.read_text(encoding="utf-8-sig")
     rows = []
     header_seen = False
@@ -281,9 +279,7 @@ def parse_point(text: str, name: str = "point") -> np.ndarray:
 
 def read_points(path, what: str = "points") -> np.ndarray:
     """(N, 3) points from a CSV (3 numbers a row), a JSON list, or Slicer Markups (.mrk.json)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(path, "no such file")
+    path = require_file(path)
     name = path.name.lower()
     if name.endswith(".mrk.json"):
         from calib.io.markups import read_markups

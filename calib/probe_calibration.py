@@ -51,6 +51,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from calib.choices import PROBE_METHODS as METHODS
 from calib.nwire import middle_wire_points, nwire_triples
 from calib.phantom import PhantomDefinition
 from calib.probe_errors import pre3d
@@ -76,7 +77,6 @@ __all__ = [
     "register_phantom",
 ]
 
-METHODS = ("svd", "linear", "lm", "five-wire")
 MIN_FRAMES = 10  # PLUS's MIN_NUMBER_OF_VALID_CALIBRATION_FRAMES
 
 

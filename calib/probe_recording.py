@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from calib.choices import LABELLINGS
 from calib.io import FileFormatError
 from calib.io.json_text import jsonable
 from calib.io.phantom_files import load_phantom
@@ -43,7 +44,6 @@ from calib.transforms import as_transform, check_rigid, invert
 from calib.wire_detection import SegmentationSettings
 from calib.wire_segmentation import (
     DEPTH_ORDERS,
-    LATERAL_ORDERS,
     SegmentedFrames,
     WireSegmenter,
 )
@@ -58,8 +58,6 @@ __all__ = [
     "run_probe_calibration",
     "draw_report",
 ]
-
-LABELLINGS = ("auto",) + tuple(f"{d}/{lat}" for d in DEPTH_ORDERS for lat in LATERAL_ORDERS)
 
 
 # ---- inputs ---------------------------------------------------------------------------------

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from calib.choices import DEPTH_ORDERS, LATERAL_ORDERS
 from calib.phantom import MULTI_NWIRE, NWIRE, PhantomDefinition
 from calib.wire_detection import SegmentationSettings, detect_dots_morphology, detect_dots_seed003
 
@@ -48,9 +49,6 @@ __all__ = [
     "DEPTH_ORDERS",
     "LATERAL_ORDERS",
 ]
-
-DEPTH_ORDERS = ("as-listed", "reversed")
-LATERAL_ORDERS = ("left-to-right", "right-to-left")
 
 
 # ---- phantom layout -------------------------------------------------------------------------

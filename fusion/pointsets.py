@@ -31,7 +31,14 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
-from calib.io import FileFormatError, atomic_path, atomic_write, read_markups, write_markups
+from calib.io import (
+    FileFormatError,
+    atomic_path,
+    atomic_write,
+    read_markups,
+    require_file,
+    write_markups,
+)
 from calib.transforms import as_points
 
 __all__ = [
@@ -225,9 +232,7 @@ def _read_mesh(path: Path) -> np.ndarray:
 
 def read_points(path) -> np.ndarray:
     """Read an (N, 3) point set (mm) from a text, CSV, markups or mesh file (see module doc)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(path, "no such file")
+    path = require_file(path)
     ext = _suffix(path)
     if ext in TEXT_SUFFIXES:
         return _read_text(path)

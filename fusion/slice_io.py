@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["SUCCESS", "succeeded", "read_us2d", "read_fan_mask", "read_named_transform",
-           "overlay_figure"]
+           "overlay_figure", "image_order"]
 
 _NO_SPACING_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 SUCCESS = {"rotation_rad": 0.05, "translation_mm": 5.0}
@@ -26,12 +26,65 @@ def succeeded(rotation_rad, translation_mm) -> np.ndarray:
 
 
 def _gray(arr: np.ndarray, path: Path) -> np.ndarray:
-    """(rows, cols) scalar pixels; colour frames become the mean of their channels."""
+    """(rows, cols) scalar pixels of a fan mask; a colour mask becomes the mean of its channels."""
     if arr.ndim == 3 and arr.shape[-1] in (3, 4):
         arr = arr[..., :3].astype(np.float64).mean(axis=-1)
     if arr.ndim != 2:
         raise ValueError(f"{path}: expected a 2D image, got pixel array of shape {arr.shape}")
     return arr
+
+
+def _grey_only(arr: np.ndarray, path) -> np.ndarray:
+    """(rows, cols) pixels of a grey-level frame; an RGB or vector frame is refused."""
+    if arr.ndim == 3 and arr.shape[-1] == 1:
+        arr = arr[..., 0]
+    if arr.ndim == 3 and arr.shape[-1] <= 4:
+        raise ValueError(f"{path}: {arr.shape[-1]} components per pixel (an RGB or vector "
+                         "image); convert the frame to greyscale")
+    if arr.ndim != 2:
+        raise ValueError(f"{path}: expected a 2D image, got pixel array of shape {arr.shape}")
+    return arr
+
+
+def _matrix_text(m: np.ndarray) -> str:
+    return "[" + ", ".join("[" + ", ".join(f"{v:.4g}" for v in row) + "]" for row in m) + "]"
+
+
+def image_order(pixels: np.ndarray, spacing, direction, what) -> tuple[np.ndarray, tuple]:
+    """The frame's pixels in its own +x (columns) / +y (rows) order, with positive spacing.
+
+    ``pixels`` is (rows, cols), ``spacing`` (sx, sy) as the file stores it (a
+    negative one is a flip), ``direction`` the image's direction matrix (ITK's:
+    column k is the physical direction of pixel axis k), 2×2, or 3×3 for a
+    single-slice 3D image. The identity is taken as is; an axis flip
+    (``diag(±1, ±1)``, or a negative spacing) reverses that axis of the pixel
+    array, so that a mirrored file is registered as what it shows; any other
+    direction (a rotation, an oblique plane) raises a ``ValueError`` naming
+    ``what`` and the matrix.
+    """
+    sp = np.asarray(spacing, dtype=np.float64).reshape(-1)[:2]
+    if sp.size != 2 or not np.all(np.isfinite(sp)) or np.any(sp == 0):
+        raise ValueError(f"{what}: pixel spacing {sp.tolist()} must be two finite non-zero "
+                         "numbers")
+    d = np.asarray(direction, dtype=np.float64)
+    n = int(round(np.sqrt(d.size)))
+    d = d.reshape(n, n) if n * n == d.size and n in (2, 3) else None
+    if d is None:
+        raise ValueError(f"{what}: direction matrix of {np.asarray(direction).size} numbers, "
+                         "expected 2x2 or 3x3")
+    signs = np.sign(np.diag(d)[:2]) * np.sign(sp)
+    axis_flip = np.diag(np.sign(np.diag(d)))
+    if (not np.all(np.isfinite(d)) or np.any(np.diag(d) == 0)
+            or not np.allclose(d, axis_flip, rtol=0.0, atol=1e-6)):
+        raise ValueError(f"{what}: direction {_matrix_text(d)} is neither the identity nor an "
+                         "axis flip; only frames with x along the columns and y along the "
+                         "rows (possibly mirrored) are accepted: resample it to such a grid")
+    out = np.asarray(pixels)
+    if signs[0] < 0:
+        out = out[:, ::-1]
+    if signs[1] < 0:
+        out = out[::-1, :]
+    return np.ascontiguousarray(out), (float(abs(sp[0])), float(abs(sp[1])))
 
 
 def read_us2d(path, frame: int | None = None, spacing=None):
@@ -41,7 +94,10 @@ def read_us2d(path, frame: int | None = None, spacing=None):
     with it. PNG/JPEG/BMP/TIFF carry none, so ``spacing`` is required. A PLUS
     sequence stores ``1 1`` (its mm scale lives in the Image→Probe
     calibration), so for a frame ``spacing`` is required unless the file
-    holds a real one, and must agree with a real one.
+    holds a real one, and must agree with a real one. A mirrored image (an
+    axis-flip direction or a negative spacing) comes back flipped into its
+    +x/+y order (:func:`image_order`); a rotated direction and an RGB or
+    vector image are refused.
     """
     import SimpleITK as sitk
 
@@ -65,18 +121,26 @@ def read_us2d(path, frame: int | None = None, spacing=None):
         elif not placeholder and not np.allclose(given, own, rtol=1e-6):
             raise ValueError(f"--spacing {given.tolist()} does not match the spacing "
                              f"{own.tolist()} stored in {p} (mismatched spacing)")
-        return _gray(np.asarray(seq.frames[frame]), p), (float(given[0]), float(given[1]))
+        return _grey_only(np.asarray(seq.frames[frame]), p), (float(given[0]), float(given[1]))
     try:
         image = sitk.ReadImage(str(p))
     except RuntimeError as exc:
         raise FileFormatError(p, f"cannot read the 2D US image ({str(exc).splitlines()[0]})"
                               ) from None
-    if image.GetDimension() == 3:
-        if image.GetSize()[2] != 1:
-            raise ValueError(f"{p}: holds {image.GetSize()[2]} frames; pick one with --frame K")
-        image = image[:, :, 0]
-    own = np.asarray(image.GetSpacing(), dtype=np.float64)
-    arr = _gray(sitk.GetArrayFromImage(image), p)
+    comps = image.GetNumberOfComponentsPerPixel()
+    if comps != 1:
+        raise ValueError(f"{p}: {comps} components per pixel (an RGB or vector image); "
+                         "convert the frame to greyscale")
+    if image.GetDimension() == 3 and image.GetSize()[2] != 1:
+        raise ValueError(f"{p}: holds {image.GetSize()[2]} frames; pick one with --frame K")
+    if image.GetDimension() not in (2, 3):
+        raise ValueError(f"{p}: a {image.GetDimension()}D image, expected one 2D frame")
+    arr = sitk.GetArrayFromImage(image)
+    if arr.ndim == image.GetDimension() + 1:  # a one-component vector image
+        arr = arr[..., 0]
+    arr, own = image_order(arr[0] if arr.ndim == 3 else arr, image.GetSpacing()[:2],
+                           image.GetDirection(), p)
+    own = np.asarray(own, dtype=np.float64)
     if p.name.lower().endswith(_NO_SPACING_SUFFIXES):
         if given is None:
             raise ValueError(f"{p}: this format stores no pixel spacing; give it with --spacing")
@@ -106,6 +170,8 @@ def read_fan_mask(path, shape) -> np.ndarray:
     if arr.ndim == 3 and arr.shape[0] == 1:
         arr = arr[0]
     arr = _gray(arr, p)
+    # The same axis flips as read_us2d, so a mask stored like its mirrored frame stays on it.
+    arr, _ = image_order(arr, image.GetSpacing()[:2], image.GetDirection(), p)
     if arr.shape != tuple(shape):
         raise ValueError(f"--fan-mask: {arr.shape[1]}×{arr.shape[0]} pixels, the 2D image is "
                          f"{shape[1]}×{shape[0]}")

@@ -5,6 +5,12 @@ the image, or RAS), checks the straight path against the marked structures
 (:mod:`planning.path_safety`), and — when a transform chain is given — maps
 the plan into the puncture robot's base and computes the needle pose, the
 flange pose and the UR pose (:mod:`planning.needle_pose`, seed 003 eq. 8–11).
+
+Whatever the chain, the plan carries the needle in the CT: the unit axis
+entry → target, the depth and the eq. 9–11 frame ``ct_from_needle``
+(:data:`NEEDLE_FRAME`). Masks are turned into distance maps only around the
+path (``reach_mm``, by default the margin + 20 mm): a clearance up to that
+distance is exact, a larger one is reported as that distance, "at least".
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from planning.needle_pose import (
     NeedlePose,
     flange_from_needle_pose,
     map_plan,
+    needle_pose,
     ur_pose,
     urscript_movel,
 )
@@ -37,9 +44,17 @@ from planning.path_safety import (
 )
 
 __all__ = ["Plan", "read_image", "plan_from_markups", "make_plan", "plan_to_dict",
-           "write_plan_json", "plan_figure"]
+           "write_plan_json", "plan_figure", "NEEDLE_FRAME", "REACH_BEYOND_MARGIN_MM"]
 
 RAS_FLIP = np.array([-1.0, -1.0, 1.0])  # RAS ↔ LPS for points
+REACH_BEYOND_MARGIN_MM = 20.0
+"""Default reach of the distance maps beyond the margin (``make_plan``'s ``reach_mm``)."""
+NEEDLE_FRAME = (
+    "seed 003 eq. 9-11 (planning.needle_pose.needle_pose) applied in the CT frame (LPS mm): "
+    "origin at the entry; +y points from the target back to the entry, so the needle "
+    "advances along -y (needle_axis) and the target is at (0, -depth_mm, 0); "
+    "x = cross(entry, target) / |cross(entry, target)|, normal to the plane of the CT "
+    "origin, entry and target (a fixed fallback when they are collinear); z = cross(x, y)")
 
 
 @dataclass
@@ -50,6 +65,16 @@ class Plan:
     margin_mm: float
     robot: NeedlePose | None = None
     pb_from_pf: np.ndarray | None = None
+
+    @property
+    def needle(self) -> NeedlePose:
+        """The eq. 9–11 needle frame in the CT: ``needle.pb_from_nt`` is ``ct_from_needle``."""
+        return needle_pose(self.entry, self.target)
+
+    @property
+    def needle_axis(self) -> np.ndarray:
+        """Unit vector entry → target in the CT (LPS)."""
+        return (self.target - self.entry) / np.linalg.norm(self.target - self.entry)
 
 
 def read_image(path, what: str = "CT") -> sitk.Image:
@@ -80,18 +105,28 @@ def _check_inside(ct: sitk.Image, point: np.ndarray, name: str) -> None:
 def make_plan(ct: sitk.Image, entry, target,
               structures: list[tuple[str, sitk.Image] | Structure],
               margin_mm: float = 5.0, chain: FrameGraph | None = None,
-              body: sitk.Image | None = None) -> Plan:
-    """Assess and (with a chain) map a planned path; raises if it violates the margin."""
+              body: sitk.Image | None = None, reach_mm: float | None = None) -> Plan:
+    """Assess and (with a chain) map a planned path; raises if it violates the margin.
+
+    Masks get distance maps within ``reach_mm`` of the path (default the margin
+    + :data:`REACH_BEYOND_MARGIN_MM`; ``math.inf``: over the whole CT).
+    """
     p_e = as_points(entry, "entry")[0]
     p_t = as_points(target, "target")[0]
     _check_inside(ct, p_e, "entry")
     _check_inside(ct, p_t, "target")
     if np.linalg.norm(p_e - p_t) < 1e-3:
         raise ValueError("entry and target: they are the same point")
+    if not margin_mm >= 0:
+        raise ValueError(f"margin: must be non-negative, got {margin_mm}")
+    reach = margin_mm + REACH_BEYOND_MARGIN_MM if reach_mm is None else float(reach_mm)
+    if not reach >= margin_mm:
+        raise ValueError(f"reach: {reach:g} mm is less than the margin {margin_mm:g} mm")
     # A Structure already carries its distance map: planning many paths builds it once.
-    prepared: list[Structure] = [item if isinstance(item, Structure)
-                                 else structure_from_mask(item[1], item[0])
-                                 for item in structures]
+    prepared: list[Structure] = [
+        item if isinstance(item, Structure)
+        else structure_from_mask(item[1], item[0], around=[p_e, p_t], reach_mm=reach)
+        for item in structures]
     if prepared:
         safety = check_path(assess_path(p_e, p_t, prepared, body=body), margin_mm)
     else:
@@ -107,14 +142,21 @@ def make_plan(ct: sitk.Image, entry, target,
 
 def plan_to_dict(plan: Plan) -> dict:
     """The JSON document written by ``usnav plan``."""
+    needle = plan.needle
     doc = {
         "coordinate_system": "LPS",
         "units": "mm",
         "entry": plan.entry.tolist(),
         "target": plan.target.tolist(),
         "depth_mm": plan.safety.length_mm,
+        "needle_axis": plan.needle_axis.tolist(),
+        "ct_from_needle": needle.pb_from_nt.tolist(),
+        "needle_frame": NEEDLE_FRAME,
+        "needle_frame_collinear_fallback": needle.collinear_fallback,
         "margin_mm": plan.margin_mm,
         "clearance_mm": plan.safety.clearance_mm,
+        "clearance_limit_mm": plan.safety.clearance_limit_mm,
+        "clearance_at_least": plan.safety.at_least,
         "closest_point": {k: v.tolist() for k, v in plan.safety.closest_point.items()},
         "tissue_length_mm": plan.safety.tissue_length_mm,
         "skin_angle_deg": plan.safety.skin_angle_deg,

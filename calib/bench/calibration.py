@@ -21,18 +21,8 @@ optical tracker of the Polaris class and an industrial arm.
 from __future__ import annotations
 
 import argparse
+import math
 import time
-
-import numpy as np
-
-from calib import hand_eye as he
-from calib.bench.report import report
-from calib.dual_arm import dual_arm_calibration
-from calib.instrument_plane import instrument_plane_calibration, instrument_plane_errors
-from calib.pivot import pivot_calibration, pivot_joint_template
-from calib.sim import tracking as sim
-from calib.tcp import tcp_four_posture, tcp_from_three_points
-from calib.transforms import invert, rotation_error, translation_error
 
 __all__ = ["NOISE_LEVELS", "run_calibration_benchmark", "add_benchmarks"]
 
@@ -66,7 +56,8 @@ class _Acc:
         self.rot, self.trans, self.stat, self.iters, self.ms = [], [], [], [], []
         self.stat_name = ""
 
-    def add(self, rot=np.nan, trans=np.nan, stat=np.nan, stat_name="", iters=None, ms=np.nan):
+    def add(self, rot=math.nan, trans=math.nan, stat=math.nan, stat_name="", iters=None,
+            ms=math.nan):
         self.rot.append(rot)
         self.trans.append(trans)
         self.stat.append(stat)
@@ -76,6 +67,8 @@ class _Acc:
         self.ms.append(ms)
 
     def row(self) -> dict:
+        import numpy as np
+
         def mean(v):
             v = np.asarray(v, dtype=float)
             return float(np.mean(v)) if np.all(np.isfinite(v)) and len(v) else float("nan")
@@ -94,6 +87,11 @@ class _Acc:
 
 
 def _pivot_rows(level, noise, trials, rng) -> list[dict]:
+    import numpy as np
+
+    from calib.pivot import pivot_calibration, pivot_joint_template
+    from calib.sim import tracking as sim
+
     rows = {k: _Acc(k, level) for k in ("pivot algebraic", "pivot sphere",
                                          "pivot algebraic, 10% outliers",
                                          "pivot robust, 10% outliers")}
@@ -123,6 +121,13 @@ def _pivot_rows(level, noise, trials, rng) -> list[dict]:
 
 
 def _tcp_rows(level, noise, trials, rng) -> list[dict]:
+    import numpy as np
+
+    from calib.dual_arm import dual_arm_calibration
+    from calib.sim import tracking as sim
+    from calib.tcp import tcp_four_posture, tcp_from_three_points
+    from calib.transforms import rotation_error, translation_error
+
     three = _Acc("tcp three points (seed 004)", level)
     four = _Acc("tcp four postures (seed 003)", level)
     dual = _Acc("dual-arm, 6 touch points (seed 003)", level)
@@ -146,6 +151,8 @@ def _tcp_rows(level, noise, trials, rng) -> list[dict]:
 
 def _axis_errors(base_from_tcp_true, base_from_tcp_est) -> tuple[float, float]:
     """Seed 004's e_θ (radians) between guide axes and e_d (mm) from the true tip to the line."""
+    import numpy as np
+
     zt, ze = base_from_tcp_true[:3, 2], base_from_tcp_est[:3, 2]
     angle = float(np.arctan2(np.linalg.norm(np.cross(zt, ze)), abs(zt @ ze)))
     d = base_from_tcp_true[:3, 3] - base_from_tcp_est[:3, 3]
@@ -153,6 +160,11 @@ def _axis_errors(base_from_tcp_true, base_from_tcp_est) -> tuple[float, float]:
 
 
 def _hand_eye_rows(level, noise, trials, rng) -> list[dict]:
+    from calib import hand_eye as he
+    from calib.sim import tracking as sim
+    from calib.tcp import tcp_from_three_points
+    from calib.transforms import rotation_error, translation_error
+
     names = [*he.HAND_EYE_METHODS, *he.ROBOT_WORLD_METHODS]
     accs = {m: _Acc(f"hand-eye {m} (OpenCV), 20 poses", level) for m in names}
     traj = {f: _Acc(f"hand-eye trajectory (seed 004, {f}), 42 poses", level)
@@ -187,7 +199,7 @@ def _hand_eye_rows(level, noise, trials, rng) -> list[dict]:
         truth = base_from_flange @ st.flange_from_marker @ s3.marker_from_tcp
         est = base_from_flange @ hand.flange_from_mounted @ tcp.frame_from_tcp
         e_theta, e_d = _axis_errors(truth, est)
-        combined.add(e_theta, e_d, ms=np.nan)
+        combined.add(e_theta, e_d, ms=math.nan)
     out = [a.row() for a in (*accs.values(), *traj.values())]
     row = combined.row()
     row["fit statistic"] = "e_θ, e_d of the guide axis"
@@ -196,6 +208,12 @@ def _hand_eye_rows(level, noise, trials, rng) -> list[dict]:
 
 
 def _instrument_rows(level, noise, trials, rng) -> list[dict]:
+    import numpy as np
+
+    from calib.instrument_plane import instrument_plane_calibration, instrument_plane_errors
+    from calib.sim import tracking as sim
+    from calib.transforms import invert, rotation_error, translation_error
+
     acc = _Acc("instrument-plane (seed 000), 20 fit + 5 held out", level, _SEED_000)
     worst = []
     for _ in range(trials):
@@ -221,6 +239,8 @@ def run_calibration_benchmark(quick: bool = False, seed: int = 0, trials: int | 
                               levels=None) -> list[dict]:
     """All rows of the benchmark (see the module docstring); reproducible from ``seed``."""
     levels = levels or (("none", "typical") if quick else ("none", "low", "typical", "high"))
+    import numpy as np
+
     trials = trials or (2 if quick else 5)
     rng = np.random.default_rng(seed)
     rows = []
@@ -236,6 +256,8 @@ def run_calibration_benchmark(quick: bool = False, seed: int = 0, trials: int | 
 
 
 def _bench(args: argparse.Namespace) -> int:
+    from calib.bench.report import report
+
     t0 = time.perf_counter()
     rows = run_calibration_benchmark(quick=args.quick, seed=args.seed, trials=args.trials)
     levels = sorted({r["noise"] for r in rows}, key=list(NOISE_LEVELS).index)

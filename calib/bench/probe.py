@@ -13,22 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-
-from calib.bench.report import report
-from calib.io import read_sequence
-from calib.probe_calibration import (
-    METHODS,
-    calibrate_probe,
-)
-from calib.probe_errors import pre3d
-from calib.probe_observations import WireObservations
-from calib.probe_recording import load_phantom_setup, run_probe_calibration
-from calib.wire_detection import SegmentationSettings
-from calib.wire_segmentation import (
-    WireSegmenter,
-)
+from calib.choices import PROBE_METHODS as METHODS
 
 SEED003_TABLE1 = {"(128, 96)": 0.78, "(0, 0)": 2.52, "(256, 0)": 2.16, "(0, 192)": 2.79,
                   "(256, 192)": 2.36, "mean": 2.12}
@@ -46,8 +31,15 @@ def _fmt_pm(stats) -> str:
 
 
 def _real_rows(data: Path, quick: bool) -> list[dict]:
-    from calib.io import read_plus_calibration_result
-    from calib.probe_errors import compare_probe_calibrations
+    import cv2
+    import numpy as np
+
+    from calib.io import read_plus_calibration_result, read_sequence
+    from calib.probe_calibration import calibrate_probe
+    from calib.probe_errors import compare_probe_calibrations, pre3d
+    from calib.probe_recording import load_phantom_setup, run_probe_calibration
+    from calib.wire_detection import SegmentationSettings
+    from calib.wire_segmentation import WireSegmenter
 
     folder = data / "plus-fcal-1.2"
     xml = folder / "PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml"
@@ -118,8 +110,12 @@ def _real_rows(data: Path, quick: bool) -> list[dict]:
 
 
 def _simulated_rows(quick: bool, seed: int) -> list[dict]:
+    import numpy as np
+
     from calib.phantoms_builtin import fcal_1_2, seed004_five_wire
+    from calib.probe_calibration import calibrate_probe
     from calib.probe_errors import compare_probe_calibrations
+    from calib.probe_observations import WireObservations
     from calib.sim.ultrasound import GEOMETRIES, TrackingNoise, simulate_recording
 
     rows = []
@@ -163,14 +159,19 @@ TABLE_LEVELS = {
 
 def _tables_protocol(quick: bool, seed: int) -> tuple[list[dict], dict]:
     """Seed 003's Tables I–II: 10 data sets × 10 images, SVD calibration, CR and PRA."""
+    import numpy as np
+
     from calib.phantoms_builtin import seed003_multilayer
-    from calib.probe_calibration import register_phantom
+    from calib.probe_calibration import calibrate_probe, register_phantom
     from calib.probe_errors import (
         calibration_reproducibility,
         compare_probe_calibrations,
         point_reconstruction_accuracy,
     )
+    from calib.probe_observations import WireObservations
     from calib.sim.ultrasound import GEOMETRIES, TrackingNoise, simulate_recording
+    from calib.wire_detection import SegmentationSettings
+    from calib.wire_segmentation import WireSegmenter
 
     phantom = seed003_multilayer()
     geo = GEOMETRIES["seed003"]
@@ -253,6 +254,8 @@ def run_probe_benchmark(quick: bool = False, seed: int = 0, data: Path | None = 
 
 
 def _bench(args: argparse.Namespace) -> int:
+    from calib.bench.report import report
+
     t0 = time.perf_counter()
     rows, settings = run_probe_benchmark(args.quick, args.seed, args.data)
     report("probe-calibration", rows, args.out, settings, COLUMNS)

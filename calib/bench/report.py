@@ -13,11 +13,26 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from calib.io.atomic import atomic_write
+from calib.io.atomic import atomic_write, check_output
 from calib.io.json_text import jsonable
 from calib.io.tables import markdown_table
 
-__all__ = ["markdown_table", "write_benchmark_json", "report", "jsonable"]
+__all__ = ["markdown_table", "write_benchmark_json", "report", "check_report_out", "jsonable"]
+
+
+def check_report_out(out: str | os.PathLike | None) -> None:
+    """Refuse an unusable benchmark ``--out`` before the benchmark runs (see :func:`report`).
+
+    A name ending in ``.json`` is the file (missing folders are made), anything
+    else the folder that receives ``NAME.json``; see
+    :func:`calib.io.atomic.check_output`.
+    """
+    if out is None:
+        return
+    if Path(out).suffix == ".json":
+        check_output(out, "--out", parents=True)
+    else:
+        check_output(out, "--out", folder=True)
 
 
 def write_benchmark_json(path: str | os.PathLike, name: str, rows: Sequence[dict],

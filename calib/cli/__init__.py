@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import argparse
 
+from calib.bench import archive as archive_bench
 from calib.bench import calibration as calibration_bench
 from calib.bench import probe as probe_bench
-from calib.cli import probe, tools
+from calib.cli import archive, probe, tools
 
+COMMANDS = (archive,)
 CALIBRATE_COMMANDS = (tools, probe)
-BENCHMARKS = (calibration_bench, probe_bench)
+BENCHMARKS = (calibration_bench, probe_bench, archive_bench)
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -37,6 +39,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     what.required = True
     for module in CALIBRATE_COMMANDS:
         module.add_calibrate_commands(what)
+    for module in COMMANDS:
+        module.add_commands(sub)
 
 
 def add_benchmarks(bench: argparse._SubParsersAction) -> None:

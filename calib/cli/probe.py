@@ -12,25 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-import cv2
-
-from calib.io import read_sequence
-from calib.io.atomic import atomic_path, atomic_write
-from calib.io.json_text import dumps
-from calib.io.transform_files import ITK_SUFFIXES, write_itk_transform
-from calib.phantoms_builtin import BUILTIN_PHANTOMS
-from calib.probe_calibration import (
-    METHODS,
-)
-from calib.probe_recording import (
-    LABELLINGS,
-    draw_report,
-    load_phantom_setup,
-    run_probe_calibration,
-)
-from calib.wire_detection import (
-    SegmentationSettings,
-)
+from calib.choices import BUILTIN_PHANTOM_NAMES, LABELLINGS, PROBE_METHODS
 
 __all__ = ["add_calibrate_commands"]
 
@@ -40,17 +22,30 @@ __all__ = ["add_calibrate_commands"]
 
 
 def _check_outputs(args) -> None:
+    from calib.io.atomic import check_output
+    from calib.io.transform_files import ITK_SUFFIXES
+
     if args.transform_out and Path(args.transform_out).suffix.lower() not in ITK_SUFFIXES:
         raise ValueError(f"{args.transform_out}: not an ITK transform file name (expected "
                          f"{', '.join(ITK_SUFFIXES)})")
     if args.report and Path(args.report).suffix.lower() != ".png":
         raise ValueError(f"{args.report}: the report is a PNG image; name it .png")
-    for p in (args.out, args.transform_out, args.report):
-        if p and not Path(p).resolve().parent.is_dir():
-            raise ValueError(f"{p}: folder {Path(p).resolve().parent} does not exist")
+    for flag, p in (("--out", args.out), ("--transform-out", args.transform_out),
+                    ("--report", args.report)):
+        if p:
+            check_output(p, flag)
 
 
 def _probe(args: argparse.Namespace) -> int:
+    import cv2
+
+    from calib.io import read_sequence
+    from calib.io.atomic import atomic_path, atomic_write
+    from calib.io.json_text import dumps
+    from calib.io.transform_files import write_itk_transform
+    from calib.probe_recording import draw_report, load_phantom_setup, run_probe_calibration
+    from calib.wire_detection import SegmentationSettings
+
     _check_outputs(args)
     setup = load_phantom_setup(args.phantom, args.phantom_to_reference, args.divots)
     overrides = {"detector": args.detector}
@@ -112,12 +107,12 @@ def add_calibrate_commands(what: argparse._SubParsersAction) -> None:
         "validation frames.")
     p.add_argument("--phantom", required=True, metavar="PHANTOM",
                    help="PLUS configuration .xml (phantom, Phantom→Reference, segmentation "
-                   f"settings), our .json/.yaml, or a built-in: {', '.join(BUILTIN_PHANTOMS)}")
+                   f"settings), our .json/.yaml, or a built-in: {', '.join(BUILTIN_PHANTOM_NAMES)}")
     p.add_argument("--calibration", required=True, metavar="CAL.igs.mha",
                    help="tracked calibration frames (PLUS sequence)")
     p.add_argument("--validation", metavar="VAL.igs.mha",
                    help="held-out tracked frames for the validation PRE3D")
-    p.add_argument("--method", choices=METHODS, default="linear",
+    p.add_argument("--method", choices=PROBE_METHODS, default="linear",
                    help="svd: seed 003 (spacing known); linear: PLUS's least squares with 3σ "
                    "rejection (default); lm: seed 001's 8 parameters; five-wire: seed 004")
     p.add_argument("--phantom-to-reference", metavar="FILE",

@@ -18,9 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from calib.io.json_text import dumps, jsonable
+from calib.choices import ALL_HAND_EYE_METHODS, HAND_EYE_SETUPS
 
 __all__ = ["add_calibrate_commands"]
 
@@ -29,16 +27,12 @@ __all__ = ["add_calibrate_commands"]
 
 def _check_output_paths(args: argparse.Namespace) -> None:
     """Refuse unusable output names before any work is done."""
+    from calib.io.atomic import check_output
     from calib.io.transform_files import ITK_SUFFIXES
 
     for flag, path in (("--out", args.out), ("--transform-out", args.transform_out)):
-        if path is None:
-            continue
-        p = Path(path)
-        if p.is_dir():
-            raise ValueError(f"{flag} {p}: is a folder, expected a file name")
-        if not p.parent.is_dir():
-            raise ValueError(f"{flag} {p}: folder {p.parent} does not exist")
+        if path is not None:
+            check_output(path, flag)
     if args.transform_out is not None and Path(args.transform_out).suffix.lower() not in \
             ITK_SUFFIXES:
         raise ValueError(f"--transform-out {args.transform_out}: not an ITK transform file name "
@@ -47,11 +41,12 @@ def _check_output_paths(args: argparse.Namespace) -> None:
 
 def _emit(args: argparse.Namespace, doc: dict, main_transform: str, summary: list[str]) -> int:
     from calib.io.atomic import atomic_write
+    from calib.io.json_text import dumps, jsonable
     from calib.io.transform_files import write_itk_transform
 
     doc = jsonable(doc)
     text = dumps(doc) + "\n"
-    matrix = np.array(doc["transforms"][main_transform]["matrix"])
+    matrix = doc["transforms"][main_transform]["matrix"]
     if args.out is None:
         if args.transform_out is not None:
             write_itk_transform(args.transform_out, matrix)
@@ -78,11 +73,11 @@ def _about(where, fn, *args, **kwargs):
 
 
 def _transforms(**named) -> dict:
-    return {name: {"matrix": np.asarray(m), "units": "mm"} for name, m in named.items()}
+    return {name: {"matrix": m, "units": "mm"} for name, m in named.items()}
 
 
 def _fmt_vec(v) -> str:
-    return "[" + ", ".join(f"{x:.3f}" for x in np.asarray(v, dtype=float)) + "]"
+    return "[" + ", ".join(f"{float(x):.3f}" for x in v) + "]"
 
 
 def _add_outputs(p: argparse.ArgumentParser, what: str) -> None:
@@ -138,6 +133,8 @@ def _pivot(args: argparse.Namespace) -> int:
 
 
 def _pivot_joint(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from calib import pivot as pv
     from calib.io.errors import FileFormatError
 
@@ -182,6 +179,8 @@ def _pivot_joint(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- TCP
 
 def _tcp(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from calib import tcp
     from calib.pose_table import parse_point, read_points, read_poses
     from calib.transforms import check_rigid
@@ -240,14 +239,15 @@ def _tcp(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------- dual arm
 
-def _read_pairs(path) -> tuple[np.ndarray, np.ndarray]:
-    from calib.io.errors import FileFormatError
+def _read_pairs(path) -> tuple:  # (ib, pb), each (N, 3)
+    import numpy as np
+
+    from calib.io.errors import FileFormatError, require_file
     from calib.pose_table import read_table
 
     path = Path(path)
     if path.suffix.lower() == ".json":
-        if not path.is_file():
-            raise FileFormatError(path, "no such file")
+        require_file(path)
         try:
             data = json.loads(path.read_text(encoding="utf-8"))
             ib = np.array(data["ib"], dtype=np.float64)
@@ -340,6 +340,8 @@ def _hand_eye(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- seed 000
 
 def _instrument_plane(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from calib import instrument_plane as ip
     from calib.pose_table import read_poses, read_table
 
@@ -413,8 +415,6 @@ def _add_spread_and_units(p: argparse.ArgumentParser, what: str) -> None:
 
 def add_calibrate_commands(what: argparse._SubParsersAction) -> None:
     """Register pivot, tcp, dual-arm, hand-eye and instrument-plane under ``usnav calibrate``."""
-    from calib.hand_eye import ALL_METHODS, SETUPS
-
     p = what.add_parser("pivot", help="needle/stylus tip from poses pivoting about it",
                         description="Tip of a tracked tool from poses taken while the tip rests "
                         f"in a divot. POSES is {_POSE_FILES}; for --method joint, a JSON file "
@@ -472,8 +472,8 @@ def add_calibrate_commands(what: argparse._SubParsersAction) -> None:
                    help="sensor_from_target per pose (tracker_from_marker for eye-to-hand)")
     p.add_argument("--tracker-transform", metavar="NAME",
                    help="transform of a tracker sequence file, e.g. MarkerToTracker")
-    p.add_argument("--setup", choices=SETUPS, default="eye-to-hand")
-    p.add_argument("--method", choices=ALL_METHODS, default="tsai")
+    p.add_argument("--setup", choices=HAND_EYE_SETUPS, default="eye-to-hand")
+    p.add_argument("--method", choices=ALL_HAND_EYE_METHODS, default="tsai")
     p.add_argument("--rotation-fit", choices=("mean", "paper"), default="mean",
                    help="trajectory method: chordal mean or seed 004 eq. 20-21 as written")
     p.add_argument("--max-rotation-residual", type=float, default=2.0, metavar="DEG",

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import SimpleITK as sitk
 
-from calib.io.errors import FileFormatError
+from calib.io.errors import FileFormatError, file_kind
 
 __all__ = ["read_image"]
 
@@ -18,8 +18,11 @@ __all__ = ["read_image"]
 def read_image(path, what: str = "image", dimension: int | None = None) -> sitk.Image:
     """An image file, or a folder holding one DICOM series; ``dimension`` is checked if given."""
     p = Path(path)
-    if not p.exists():
+    kind = file_kind(p)
+    if kind is None:
         raise FileFormatError(p, f"no such {what} file or folder")
+    if kind not in ("a regular file", "a folder"):  # SimpleITK would block on a FIFO
+        raise FileFormatError(p, f"is {kind}, not an image file or a DICOM folder ({what})")
     try:
         if p.is_dir():
             reader = sitk.ImageSeriesReader()

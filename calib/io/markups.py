@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.io.atomic import atomic_write
-from calib.io.errors import FileFormatError
+from calib.io.errors import FileFormatError, require_file
 from calib.transforms import as_points
 
 __all__ = ["MARKUPS_SCHEMA", "read_markups", "write_markups"]
@@ -94,9 +94,7 @@ def read_markups(path) -> tuple[np.ndarray, list[str]]:
     control points whose ``positionStatus`` is not ``"defined"`` (placeholders
     Slicer keeps for points not yet placed) are skipped.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(path, "no such file")
+    path = require_file(path)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

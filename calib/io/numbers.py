@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["parse_numbers"]
 
@@ -31,6 +33,8 @@ def parse_numbers(text, name: str, count: int | Iterable[int] | None = None, *,
     ``None`` accepts any number, none included. ``positive`` refuses zero and
     negative values.
     """
+    import numpy as np  # here: every command imports this module to build its parser
+
     raw = str(text).strip()
     parts = [p for p in _SEPARATORS.split(raw) if p]
     try:

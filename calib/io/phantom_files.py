@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 from calib.io.atomic import atomic_write
-from calib.io.errors import FileFormatError
+from calib.io.errors import FileFormatError, require_file
 from calib.io.plus_config import read_plus_config
 from calib.phantom import PhantomDefinition, phantom_from_dict, phantom_to_dict
 
@@ -19,9 +19,7 @@ __all__ = ["load_phantom", "load_phantom_json", "load_phantom_yaml", "save_phant
 
 
 def _load_with(path, parse, fmt: str, errors: tuple) -> PhantomDefinition:
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(path, "no such file")
+    path = require_file(path)
     try:
         data = parse(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, *errors) as exc:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.io.errors import FileFormatError
+from calib.io.errors import FileFormatError, about_flag, require_file
 from calib.phantom import Landmark, PhantomDefinition, Wire, WirePattern
 from calib.transforms import as_transform, invert
 
@@ -47,9 +47,7 @@ __all__ = [
 
 
 def _parse_xml(path) -> tuple[Path, ET.Element]:
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(path, "no such file")
+    path = require_file(path)
     try:
         return path, ET.parse(path).getroot()
     except ET.ParseError as exc:
@@ -411,9 +409,8 @@ def load_image_to_probe(path) -> np.ndarray:
     """``probe_from_image`` from a 4×4 file (text, JSON, ITK) or a PLUS configuration XML."""
     from calib.io.transform_files import read_transform
 
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"--image-to-probe {path}: no such file")
+    with about_flag("--image-to-probe"):
+        path = require_file(path)
     if path.suffix.lower() == ".xml":
         return read_plus_config(path).get("Probe", "Image")
     return read_transform(path)

@@ -2,25 +2,31 @@
 
 A PLUS sequence file (``.igs.mha``, ``.seq.mha``, ``.igs.nrrd``,
 ``.seq.nrrd``, or plain ``.mha``/``.mhd``/``.nrrd``) is a 3D MetaImage or NRRD
-image whose third axis is the frame index, plus custom header fields:
+image whose last axis is the frame index (in NRRD a ``list`` axis: ``kinds:
+domain domain list`` in a 2D space), plus custom header fields:
 
 - per frame ``Seq_FrameNNNN_<Name>``: ``<A>To<B>Transform`` (16 numbers,
   row-major), ``<A>To<B>TransformStatus`` (``OK``, ``INVALID``...),
   ``Timestamp`` (seconds), and others (``ImageStatus``, ``FrameNumber``,
   ``UnfilteredTimestamp``...);
-- global ones such as ``UltrasoundImageOrientation`` (``MF``, ``MFA``...) and
-  ``Kinds``.
+- global ones such as ``UltrasoundImageOrientation`` (``MF``, ``MFA``...),
+  ``UltrasoundImageType`` (``BRIGHTNESS``...) and ``Kinds``. PLUS's NRRD files
+  spell them ``ultrasound image orientation``/``type`` and the image status
+  ``Status``; in memory they keep their MetaImage names.
 
-We read and write them through SimpleITK: its MetaImage and NRRD readers are
-well kept (compression, byte order, detached data, vector pixels), and the
-PLUS keys are custom MetaIO/NRRD fields that SimpleITK already keeps: the
-reader lists them in ``GetMetaDataKeys()`` and the writer puts string metadata
-back into the header of both formats. So no hand-written header parser.
+We read them through SimpleITK: its MetaImage and NRRD readers are well kept
+(compression, byte order, detached data, vector pixels, PLUS's list axis),
+and the PLUS keys are custom MetaIO/NRRD fields that SimpleITK keeps: the
+reader lists them in ``GetMetaDataKeys()``. So no hand-written header parser.
+MetaImage files are written through SimpleITK too (it puts string metadata
+back into the header); NRRD files are written by hand in PLUS's layout,
+because SimpleITK's NRRD writer can only make a volume of them
+(:mod:`calib.io.sequence_nrrd` says why and what it writes).
 
 The pieces: :class:`~calib.io.tracked_sequence.TrackedSequence` (the data
 and its checks, re-exported here), :mod:`calib.io.sequence_header` (header
-fields ↔ sequence, through SimpleITK), and this module, the public reader and
-writer of the files.
+fields ↔ sequence, through SimpleITK), :mod:`calib.io.sequence_nrrd` (the
+NRRD writer), and this module, the public reader and writer of the files.
 
 Convention: PLUS's ``AToBTransform`` maps points from frame A to frame B, so
 it is usnav's ``b_from_a``; ``ProbeToTrackerTransform`` is
@@ -43,6 +49,7 @@ import SimpleITK as sitk
 from calib.io.atomic import atomic_path, full_suffix
 from calib.io.errors import SequenceFormatError
 from calib.io.sequence_header import _itk_reason, _open_reader, _read_header, _sequence_image
+from calib.io.sequence_nrrd import _nrrd_header, _write_nrrd_sequence
 from calib.io.tracked_sequence import TrackedSequence
 
 __all__ = [
@@ -124,11 +131,25 @@ def write_sequence(path, seq: TrackedSequence, compress: bool = True) -> None:
     matrix is all NaN gets only the status), timestamps where finite, the
     other per-frame fields where not empty, and the global header fields
     (``UltrasoundImageOrientation``...). The file appears only once complete.
+
+    ``.nrrd`` files (``.seq.nrrd``, ``.igs.nrrd``) are written in PLUS's NRRD
+    layout (:mod:`calib.io.sequence_nrrd`: a ``list`` frame axis in a 2D
+    space); ``compress`` picks ``encoding: gz`` or ``raw``.
     """
     path = Path(path)
     _check_suffix(path)
     if not isinstance(seq, TrackedSequence):
         raise ValueError(f"seq: expected a TrackedSequence, got {type(seq).__name__}")
+    if path.name.lower().endswith(".nrrd"):
+        header = _nrrd_header(seq, bool(compress))
+        with atomic_path(path) as tmp:
+            try:
+                _write_nrrd_sequence(tmp, header, seq.frames, bool(compress))
+            except OSError as exc:
+                raise SequenceFormatError(
+                    path, f"could not write the image ({exc.strerror or exc})"
+                ) from None
+        return
     image = _sequence_image(seq)
     detached = full_suffix(path).lower().endswith(".mhd")
     with atomic_path(path) as tmp:

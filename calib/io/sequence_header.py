@@ -8,14 +8,18 @@ timestamps and other fields; global fields), with a one-line
 :class:`~calib.io.errors.SequenceFormatError` for whatever does not fit (a
 MetaImage header missing a required field, a frame-count mismatch, a
 transform without 16 numbers...). :func:`calib.io.describe.describe_file`
-uses the same two to summarise a sequence without decoding a pixel.
+uses the same two to summarise a sequence without decoding a pixel. In an
+NRRD file, PLUS's ``ultrasound image orientation`` / ``ultrasound image type``
+and per-frame ``Status`` are read under their MetaImage names
+(``UltrasoundImageOrientation``, ``UltrasoundImageType``, ``ImageStatus``).
 
-Writing (:func:`_sequence_image`): the frames as a SimpleITK image with every
-field as string metadata, which its MetaImage and NRRD writers put back into
-the header. Numbers are written with :func:`repr` (the shortest text that
-reads back to the same float64), so a written file reads back bit-exact and
-re-writing an unchanged PLUS file keeps its numbers (``-0.0215859`` stays
-``-0.0215859``).
+Writing (:func:`_frame_fields`, the per-frame fields of both formats;
+:func:`_sequence_image`, a MetaImage file): the frames as a SimpleITK image with
+every field as string metadata, which its MetaImage writer puts back into the
+header (NRRD files are written by :mod:`calib.io.sequence_nrrd`). Numbers
+are written with :func:`repr` (the shortest text that reads back to the same
+float64), so a written file reads back bit-exact and re-writing an unchanged
+PLUS file keeps its numbers (``-0.0215859`` stays ``-0.0215859``).
 """
 
 from __future__ import annotations
@@ -26,9 +30,12 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from calib.io.errors import SequenceFormatError
+from calib.io.errors import SequenceFormatError, require_file
 from calib.io.tracked_sequence import (
     _FRAME_KEY,
+    _IMAGE_STATUS,
+    _NRRD_GLOBAL_KEYS,
+    _NRRD_IMAGE_STATUS,
     _OK,
     _READER_KEY_PREFIXES,
     _STATUS,
@@ -98,8 +105,7 @@ def _header_problem(path: Path, exc: Exception) -> str:
 
 
 def _open_reader(path: Path) -> sitk.ImageFileReader:
-    if not path.is_file():
-        raise SequenceFormatError(path, "no such file")
+    require_file(path, SequenceFormatError)
     reader = sitk.ImageFileReader()
     reader.SetFileName(str(path))
     try:
@@ -153,6 +159,8 @@ def _read_header(path: Path, reader: sitk.ImageFileReader) -> _Header:
             path, f"expected 2D frames stacked along a third axis, got {dim}D"
         )
 
+    nrrd = values.get("ITK_InputFilterName") == "NrrdImageIO"
+    nrrd_names = {key: name for name, key in _NRRD_GLOBAL_KEYS.items()} if nrrd else {}
     per_frame: dict[int, dict[str, str]] = {}
     prefixes: dict[int, str] = {}
     header: dict[str, str] = {}
@@ -164,6 +172,8 @@ def _read_header(path: Path, reader: sitk.ImageFileReader) -> _Header:
             prefixes[idx] = f"Seq_Frame{m[1]}_"
         elif key.startswith(_READER_KEY_PREFIXES):
             continue
+        elif key.strip().lower() in nrrd_names:  # "ultrasound image orientation" in an NRRD
+            header[nrrd_names[key.strip().lower()]] = value.strip()
         elif key == "Modality" and value.strip() == "MET_MOD_UNKNOWN":
             continue  # MetaImageIO's default, not in the file
         elif not _usable_header_key(key):
@@ -179,6 +189,10 @@ def _read_header(path: Path, reader: sitk.ImageFileReader) -> _Header:
                 f"image has {n} frames but per-frame fields are given for {len(indices)} frames "
                 f"(numbers {indices[0]} to {indices[-1]})",
             )
+    if nrrd and not any(_IMAGE_STATUS in f for f in per_frame.values()):
+        for fields in per_frame.values():  # PLUS's NRRD "Seq_FrameNNNN_Status" is ImageStatus
+            if _NRRD_IMAGE_STATUS in fields:
+                fields[_IMAGE_STATUS] = fields.pop(_NRRD_IMAGE_STATUS)
 
     names: list[str] = []
     for idx in sorted(per_frame):
@@ -251,11 +265,14 @@ def _read_header(path: Path, reader: sitk.ImageFileReader) -> _Header:
         )
     except ValueError as exc:
         raise SequenceFormatError(path, str(exc)) from None
+    pixel_type = sitk.GetPixelIDValueAsString(reader.GetPixelID())
+    if frames_in_components:  # ITK's "vector" is the list of frames: each frame is scalar
+        pixel_type = pixel_type.removeprefix("vector of ")
     return _Header(
         n_frames=n,
         size=(int(size[0]), int(size[1])),
         components=comps,
-        pixel_type=sitk.GetPixelIDValueAsString(reader.GetPixelID()),
+        pixel_type=pixel_type,
         frames_in_components=frames_in_components,
         sequence=seq,
     )
@@ -264,25 +281,27 @@ def _read_header(path: Path, reader: sitk.ImageFileReader) -> _Header:
 # ---- writing ------------------------------------------------------------------------------
 
 
-def _sequence_image(seq: TrackedSequence) -> sitk.Image:
-    frames = seq.frames
-    if len(seq) == 0 or 0 in frames.shape[1:3]:
+def _check_frames(frames: np.ndarray) -> None:
+    if frames.shape[0] == 0 or 0 in frames.shape[1:3]:
         raise ValueError(f"frames: nothing to write (shape {frames.shape})")
     if frames.dtype == np.bool_ or frames.dtype.kind not in "uif":
         raise ValueError(
             f"frames: pixel type {frames.dtype} cannot be written; use uint8 or similar"
         )
-    image = sitk.GetImageFromArray(np.ascontiguousarray(frames), isVector=frames.ndim == 4)
-    image.SetSpacing((*seq.spacing, 1.0))
-    image.SetOrigin(seq.origin)
-    for key, value in seq.header.items():
-        if value:  # MetaImageIO cannot write an empty field
-            image.SetMetaData(key, value)
+
+
+def _frame_fields(seq: TrackedSequence, fmt_time=_fmt) -> list[dict[str, str]]:
+    """Per frame, the ``Seq_FrameNNNN_<name>`` fields to write: name → text.
+
+    Every transform with its status (a frame whose matrix is all NaN gets only
+    the status), the timestamp where finite (formatted by ``fmt_time``), the
+    other per-frame fields where not empty.
+    """
     n = len(seq)
+    fields: list[dict[str, str]] = [{} for _ in range(n)]
     for name, mats in seq.transforms.items():
         status = seq.statuses[name]
         for i in range(n):
-            prefix = f"Seq_Frame{i:04d}_"
             m = mats[i]
             if np.isnan(m).all():
                 if status[i] == _OK:
@@ -290,13 +309,28 @@ def _sequence_image(seq: TrackedSequence) -> sitk.Image:
             else:
                 if status[i] == _OK and not np.all(np.isfinite(m)):
                     raise ValueError(f"transforms[{name!r}]: frame {i} is not finite but status OK")
-                image.SetMetaData(prefix + name, _fmt_matrix(m))
-            image.SetMetaData(prefix + name + _STATUS, str(status[i]))
+                fields[i][name] = _fmt_matrix(m)
+            fields[i][name + _STATUS] = str(status[i])
     for i, t in enumerate(seq.timestamps):
         if np.isfinite(t):
-            image.SetMetaData(f"Seq_Frame{i:04d}_{_TIMESTAMP}", _fmt(t))
+            fields[i][_TIMESTAMP] = fmt_time(t)
     for name, values in seq.frame_fields.items():
         for i, v in enumerate(values):
             if v:
-                image.SetMetaData(f"Seq_Frame{i:04d}_{name}", v)
+                fields[i][name] = v
+    return fields
+
+
+def _sequence_image(seq: TrackedSequence) -> sitk.Image:
+    frames = seq.frames
+    _check_frames(frames)
+    image = sitk.GetImageFromArray(np.ascontiguousarray(frames), isVector=frames.ndim == 4)
+    image.SetSpacing((*seq.spacing, 1.0))
+    image.SetOrigin(seq.origin)
+    for key, value in seq.header.items():
+        if value:  # MetaImageIO cannot write an empty field
+            image.SetMetaData(key, value)
+    for i, fields in enumerate(_frame_fields(seq)):
+        for name, text in fields.items():
+            image.SetMetaData(f"Seq_Frame{i:04d}_{name}", text)
     return image

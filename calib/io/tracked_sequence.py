@@ -5,7 +5,11 @@ on construction (shapes, one-word statuses, field names a MetaImage or NRRD
 header can store), so anything it holds can be written back
 (:func:`calib.io.sequence.write_sequence`). The PLUS field-name conventions
 live here too: per-frame fields are ``Seq_FrameNNNN_<Name>``, a transform is
-``<A>To<B>Transform`` with its ``<A>To<B>TransformStatus``.
+``<A>To<B>Transform`` with its ``<A>To<B>TransformStatus``. In memory the
+names are those of PLUS's MetaImage files (``UltrasoundImageOrientation``,
+``UltrasoundImageType``, per-frame ``ImageStatus``); its NRRD files spell them
+``ultrasound image orientation``, ``ultrasound image type`` and ``Status``,
+and the NRRD reader and writer translate.
 
 Convention: PLUS's ``AToBTransform`` maps points from frame A to frame B, so
 it is usnav's ``b_from_a``; ``ProbeToTrackerTransform`` is
@@ -29,6 +33,14 @@ _STATUS = "Status"
 _OK = "OK"
 # Metadata that SimpleITK's readers add by themselves; not part of the PLUS header.
 _READER_KEY_PREFIXES = ("ITK_", "NRRD_")
+# PLUS's NRRD writer spells three fields differently from its MetaImage writer:
+# global fields (MetaImage name -> NRRD key) and the per-frame image status.
+_NRRD_GLOBAL_KEYS = {
+    "UltrasoundImageOrientation": "ultrasound image orientation",
+    "UltrasoundImageType": "ultrasound image type",
+}
+_IMAGE_STATUS = "ImageStatus"  # Seq_FrameNNNN_ImageStatus in .igs.mha
+_NRRD_IMAGE_STATUS = "Status"  # Seq_FrameNNNN_Status in .igs.nrrd / .seq.nrrd
 
 
 def _transform_key(name) -> str:

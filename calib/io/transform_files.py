@@ -36,7 +36,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from calib.io.atomic import atomic_path, atomic_write
-from calib.io.errors import FileFormatError
+from calib.io.errors import FileFormatError, require_file
 from calib.transforms import as_transform, check_rigid, euler_from_transform, invert
 
 __all__ = [
@@ -86,8 +86,7 @@ def _fmt(value: float) -> str:
 
 
 def _require_file(path: Path) -> None:
-    if not path.is_file():
-        raise FileFormatError(path, "no such file")
+    require_file(path)  # says "is a folder, not a file" etc. rather than "no such file"
 
 
 def _checked(path: Path, matrix, what: str = "matrix") -> np.ndarray:

@@ -39,8 +39,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["add_benchmarks", "run_cpd_benchmark"]
 
@@ -79,6 +81,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _vessel_points(seed: int, breath_hold_s: float, size: str):
+    import numpy as np
+
     from calib import transforms as tf
     from fusion.phantoms.abdomen import make_abdomen_case
     from fusion.pointsets import surface_points
@@ -100,6 +104,8 @@ def _say(text: str) -> None:
 
 
 def _max_difference(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> float:
+    import numpy as np
+
     from calib.transforms import apply
 
     return float(np.max(np.linalg.norm(apply(a, points) - apply(b, points), axis=1)))
@@ -179,6 +185,8 @@ print(json.dumps({"seconds": seconds, "iterations": r.iterations, "sigma2": r.si
 
 
 def _large_row(us_points: np.ndarray, n: int, threads, rng) -> dict:
+    import numpy as np
+
     fixed, moving, truth = _known_motion(us_points, n, rng)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "large.npz"
@@ -188,7 +196,8 @@ def _large_row(us_points: np.ndarray, n: int, threads, rng) -> dict:
         env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
         proc = subprocess.run([sys.executable, "-c", _LARGE_WORKER, str(path),
                                "none" if threads is None else str(threads)],
-                              capture_output=True, text=True, env=env, check=False)
+                              capture_output=True, text=True, encoding="utf-8", env=env,
+                              check=False)
     if proc.returncode != 0:
         raise ValueError(f"large row: the worker failed: {proc.stderr.strip().splitlines()[-1]}")
     res = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -228,6 +237,8 @@ def _known_motion(points: np.ndarray, n: int, rng):
     The samples are disjoint when the surface has ``2n`` vertices, else drawn
     independently (they share some vertices; the noise still differs).
     """
+    import numpy as np
+
     from calib import transforms as tf
 
     if len(points) < n:
@@ -249,6 +260,7 @@ def run_cpd_benchmark(quick: bool = False, points: int | None = None, large: int
                       seed: int = 3, breath_hold_s: float = 1.0, threads: int | None = None,
                       breath_holds=(0.0, 0.5, 1.0, 1.5, 2.0)) -> tuple[list[dict], dict]:
     """Rows of the benchmark (see the module docstring) and its settings."""
+    import numpy as np
     import torch
 
     from calib import transforms as tf

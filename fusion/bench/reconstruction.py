@@ -25,11 +25,10 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import TYPE_CHECKING
 
-import numpy as np
-
-from calib.bench.report import report
-from calib.io import TrackedSequence
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["run_femur_benchmark", "add_benchmarks", "PAPER_SEGMENTATION_S"]
 
@@ -46,6 +45,8 @@ def _reduced_truth_rows(case, k: int, f: int, cols: int) -> np.ndarray:
 def _region_scores(masks, truth_rows, pix_mm) -> dict:
     """Dice of each region against the true bone region (at and below the true surface row
     in the columns with bone), and the mean distance of the region's top to that row."""
+    import numpy as np
+
     dice, top = [], []
     for m, t in zip(masks, truth_rows, strict=True):
         rows = np.arange(m.shape[0])[:, None]
@@ -60,6 +61,8 @@ def _region_scores(masks, truth_rows, pix_mm) -> dict:
 
 
 def _row_error_mm(ridges, truth_rows, pix_mm) -> dict:
+    import numpy as np
+
     errs = []
     for r, t in zip(ridges, truth_rows, strict=True):
         ok = np.isfinite(r) & np.isfinite(t)
@@ -74,6 +77,10 @@ def _row_error_mm(ridges, truth_rows, pix_mm) -> dict:
 
 
 def run_femur_benchmark(quick: bool = False, seed: int = 2, out=None) -> list[dict]:
+    import numpy as np
+
+    from calib.bench.report import report
+    from calib.io import TrackedSequence
     from fusion.phantoms.femur import make_femur_case
     from fusion.reconstruction import denoising as dn
     from fusion.reconstruction import segmentation as sg

@@ -23,14 +23,12 @@ import argparse
 import json
 import os
 import subprocess
-import sys
 import tempfile
-import threading
 import time
 import urllib.request
 from pathlib import Path
 
-import numpy as np
+from fusion.bench.service_process import start_service
 
 __all__ = ["add_benchmarks", "run_service_benchmark"]
 
@@ -49,6 +47,13 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
                    help="registration preset (fast; small = the reduced search the tests use, "
                    "fusion.phantoms.service_case.SMALL_SEARCH)")
     p.add_argument("--seed", type=int, default=3, help="phantom seed (3)")
+    p.add_argument("--faults", action="store_true",
+                   help="instead, the fault suite: fuzz, kill -9, concurrent clients and each "
+                   "attack of issue 19 (fusion.bench.service_faults); --quick: its short form")
+    p.add_argument("--plus", action="store_true",
+                   help="instead, frames from a stand-in PlusServer that restarts twice, taken "
+                   "by `usnav serve --plus` (fusion.bench.service_plus): 60 s at --rate (quick: "
+                   "12 s, small phantom), none may be lost or processed twice")
     p.add_argument("--out", help="JSON file or folder for the results")
     p.set_defaults(func=_run)
 
@@ -56,6 +61,34 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from calib.bench.report import report
 
+    if args.faults:
+        from fusion.bench import cli_faults, service_defects
+        from fusion.bench.service_faults import FLOORS, run_fault_suite
+
+        rows, settings = run_fault_suite([*FLOORS, *service_defects.CASES, *cli_faults.CASES],
+                                         quick=args.quick)
+        shown = [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]
+        report("service-faults", shown, args.out, {**settings, "rows": rows})
+        failed = [r["case"] for r in rows if r["ok"] != "yes"]
+        if failed:
+            print(f"usnav bench service --faults: {len(failed)} case(s) not handled: "
+                  f"{', '.join(failed)}")
+        return 1 if failed else 0
+    if args.plus:
+        from fusion.bench.service_plus import run_plus_benchmark
+
+        seconds = args.seconds if args.seconds is not None else (12.0 if args.quick else 60.0)
+        rows, settings = run_plus_benchmark(quick=args.quick, rate_hz=args.rate,
+                                            seconds=seconds, preset=args.preset, seed=args.seed)
+        report("service-plus", rows, args.out, settings)
+        total = rows[-1]
+        mispaired = settings["registered_at_another_frames_pose"]
+        if total["lost"] or total["repeated"] or settings["stored_not_sent"] or mispaired:
+            print(f"usnav bench service --plus: {total['lost']} frame(s) lost, "
+                  f"{total['repeated']} processed twice, {mispaired} paired with another "
+                  "frame's pose")
+            return 1
+        return 0
     seconds = args.seconds if args.seconds is not None else (6.0 if args.quick else 20.0)
     rows, settings = run_service_benchmark(quick=args.quick, rate_hz=args.rate, seconds=seconds,
                                            preset=args.preset, seed=args.seed)
@@ -69,30 +102,6 @@ def _get_json(url: str, token: str) -> dict:
         return json.loads(r.read())
 
 
-def _start_service(session: Path, timeout: float = 180.0):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[2]),
-                                         env.get("PYTHONPATH", "")])
-    proc = subprocess.Popen([sys.executable, "-m", "fusion.cli.service", "--session", str(session),
-                             "--port", "0", "--http-port", "0"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
-    result: dict = {}
-
-    def read_line():
-        result["line"] = proc.stdout.readline()
-
-    t = threading.Thread(target=read_line, daemon=True)
-    t.start()
-    t.join(timeout)
-    line = result.get("line", "")
-    if not line:
-        proc.kill()
-        err = proc.stderr.read()[-2000:] if proc.stderr else ""
-        raise RuntimeError(f"service did not start: {err}")
-    doc = json.loads(line)
-    return proc, doc
-
-
 def _hostport(text: str) -> tuple[str, int]:
     host, port = text.rsplit(":", 1)
     return host, int(port)
@@ -101,6 +110,8 @@ def _hostport(text: str) -> tuple[str, int]:
 def run_service_benchmark(quick: bool = True, rate_hz: float = 10.0, seconds: float = 6.0,
                           preset: str = "fast", seed: int = 3) -> tuple[list[dict], dict]:
     """Run the benchmark; returns ``(rows, settings)`` for :func:`calib.bench.report.report`."""
+    import numpy as np
+
     from calib import transforms as tf
     from fusion.phantoms.service_case import SMALL_SEARCH, make_service_case
     from fusion.service.client import RecordingClient
@@ -115,7 +126,13 @@ def run_service_benchmark(quick: bool = True, rate_hz: float = 10.0, seconds: fl
         t0 = time.perf_counter()
         case = make_service_case(Path(tmp) / "session", seed=seed, size=size,
                                  poses=4 if quick else 8, n_frames=n_frames, rate_hz=rate_hz,
-                                 settings={"registration": registration})
+                                 settings={"registration": registration,
+                                           # the simulated stream jumps between probe views
+                                           # at every frame, which the consistency check
+                                           # would rightly call doubtful
+                                           "consistency": {"max_pose_step_mm": None,
+                                                           "max_pose_step_deg": None,
+                                                           "max_similarity_ratio": None}})
         build_s = time.perf_counter() - t0
         session = load_session(case.session)
         shape = case.frames[0].pixels.shape
@@ -138,7 +155,7 @@ def run_service_benchmark(quick: bool = True, rate_hz: float = 10.0, seconds: fl
                 tf.apply(pb_from_ct, session.target_ct)[0] - f.target_pb)))
         del reg
 
-        proc, hello = _start_service(case.session)
+        proc, hello = start_service(case.session)
         try:
             host, port = _hostport(hello["igtl"])
             http_host, http_port = _hostport(hello["http"])

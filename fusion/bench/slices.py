@@ -11,10 +11,12 @@ import argparse
 import math
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+from fusion.choices import SIMILARITIES
 
-from fusion.slice_io import SUCCESS, succeeded
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["run_slice_benchmark", "add_benchmarks"]
 
@@ -27,6 +29,8 @@ PAPER_FIGURES = {"registrations": 45, "rotation_before": 0.526, "rotation_after"
 
 def _start(rng: np.random.Generator, truth: np.ndarray, level, fan_points, max_tries: int = 200):
     """A §V-B start: truth + U(±0.6 rad) and U(±15 mm) per parameter, redrawn if it misses."""
+    import numpy as np
+
     from fusion import slicing
 
     for tries in range(1, max_tries + 1):
@@ -40,6 +44,8 @@ def _start(rng: np.random.Generator, truth: np.ndarray, level, fan_points, max_t
 
 def _fan_tre(fan_points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     """Mean distance (mm) between where two us2d_from_us3d put the fan pixels in us3d."""
+    import numpy as np
+
     from calib import transforms as tf
 
     q = np.column_stack([fan_points, np.zeros(len(fan_points))])
@@ -49,6 +55,10 @@ def _fan_tre(fan_points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _row(name: str, runs: list[dict], note: str = "") -> dict:
+    import numpy as np
+
+    from fusion.slice_io import succeeded
+
     def col(key):
         return np.array([r[key] for r in runs], dtype=float)
 
@@ -86,8 +96,11 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
     run (it takes tens of minutes each on a CPU); the fast preset also runs on
     exactly those, so the speed ratio compares the same registrations.
     """
+    import numpy as np
+
     from fusion import mrf, slicing
     from fusion.phantoms.slice_pairs import make_slice_pairs
+    from fusion.slice_io import SUCCESS
 
     if pairs < 1 or starts < 1:
         raise ValueError(f"benchmark: pairs and starts must be positive, got {pairs}, {starts}")
@@ -260,7 +273,7 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--paper-registrations", type=int,
                    help="run the paper preset on the first N registrations only (3; quick 1; "
                    "-1 for all: hours on a CPU)")
-    p.add_argument("--similarity", choices=("ssd", "ncc"), default="ssd")
+    p.add_argument("--similarity", choices=SIMILARITIES, default="ssd")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1)")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda or auto")
     p.add_argument("--seed", type=int, default=0)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
+from fusion.choices import FEMUR_SIZES
 
 __all__ = ["add_phantom_commands"]
 
@@ -21,8 +21,10 @@ def add_phantom_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_femur(args: argparse.Namespace) -> int:
+    from calib.io import check_output
     from fusion.phantoms.femur import SLICE_SPACING_MM, make_femur_case, write_femur_case
 
+    check_output(args.out, "--out", folder=True)
     case = make_femur_case(seed=args.seed, size=args.size, n_slices=args.slices)
     files = write_femur_case(case, args.out)
     cols, rows = case.sequence.image_size
@@ -34,8 +36,6 @@ def _cmd_femur(args: argparse.Namespace) -> int:
 
 
 def _add_femur(subparsers: argparse._SubParsersAction) -> None:
-    from fusion.phantoms.femur import SIZES
-
     p = subparsers.add_parser(
         "femur", help="robot-swept B-mode slices of a thigh with the true femur surface",
         description="Simulate seed 002's acquisition: a robot sweeps a probe along a thigh in "
@@ -43,7 +43,7 @@ def _add_femur(subparsers: argparse._SubParsersAction) -> None:
         "robot chain and the true bone surface (STL, LPS).")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--seed", type=int, default=2, help="random seed (default 2)")
-    p.add_argument("--size", choices=sorted(SIZES), default="paper",
+    p.add_argument("--size", choices=sorted(FEMUR_SIZES), default="paper",
                    help="paper: 297 slices of 720×576 px (default); small/tiny for tests")
     p.add_argument("--slices", type=int, default=None, help="number of slices (default: size's)")
     p.set_defaults(func=_cmd_femur)
@@ -69,8 +69,12 @@ def _add_abdomen(sub: argparse._SubParsersAction) -> None:
 
 
 def _phantom_abdomen(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from calib.io import check_output
     from fusion.phantoms.abdomen import make_abdomen_case, write_abdomen_case
 
+    check_output(args.out, "--out", folder=True)
     case = make_abdomen_case(args.seed, args.breath_hold, args.size, ribs=not args.no_ribs,
                              n_tumours=args.tumours)
     files = write_abdomen_case(case, args.out)

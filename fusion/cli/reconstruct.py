@@ -33,19 +33,27 @@ def _settings_from_args(args):
 
 
 def _check_out(path, what: str, suffixes) -> Path:
+    from calib.io import check_output
+
     path = Path(path)
     name = path.name.lower()
     if not any(name.endswith(s) for s in suffixes):
         raise ValueError(f"{what} {path}: must end in {', '.join(suffixes)}")
-    if not path.parent.is_dir():
-        raise ValueError(f"{what} {path}: folder {path.parent} does not exist")
-    return path
+    return check_output(path, what)
+
+
+def _read_sequence(path):
+    """``--sequence``: errors name the flag and the file (a folder is not a sequence)."""
+    from calib.io import about_flag, read_sequence
+
+    with about_flag("--sequence"):
+        return read_sequence(path)
 
 
 def _cmd_femur(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from calib.io import load_image_to_probe, read_sequence
+    from calib.io import load_image_to_probe
     from fusion.reconstruction.pipeline import (
         VOLUME_SUFFIXES,
         reconstruct_femur,
@@ -60,7 +68,7 @@ def _cmd_femur(args: argparse.Namespace) -> int:
     settings = _settings_from_args(args)
     p = load_image_to_probe(args.image_to_probe) if args.image_to_probe else None
     t0 = time.perf_counter()
-    seq = read_sequence(args.sequence)
+    seq = _read_sequence(args.sequence)
     t_read = time.perf_counter() - t0
     bar = tqdm(total=0, desc="femur", disable=None, file=sys.stderr)
     state = {"stage": None}
@@ -93,7 +101,7 @@ def _cmd_femur(args: argparse.Namespace) -> int:
 
 
 def _cmd_volume(args: argparse.Namespace) -> int:
-    from calib.io import load_image_to_probe, read_plus_config, read_sequence
+    from calib.io import load_image_to_probe, read_plus_config
     from fusion.reconstruction.pipeline import VOLUME_SUFFIXES, write_volume
     from fusion.reconstruction.volume import reconstruct_volume
 
@@ -118,7 +126,7 @@ def _cmd_volume(args: argparse.Namespace) -> int:
         raise ValueError(f"interpolation: {interp!r} is not nearest or linear")
     fill = args.fill_holes or str(settings.get("FillHoles", "OFF")).upper() == "ON"
     t0 = time.perf_counter()
-    seq = read_sequence(args.sequence)
+    seq = _read_sequence(args.sequence)
     image, info = reconstruct_volume(seq, p, args.reference, spacing, clip, interp, fill)
     write_volume(out, image)
     print(f"volume: {info['frames_used']} of {info['frames']} frames, {interp}, mean compounding"
@@ -134,11 +142,10 @@ def _cmd_volume(args: argparse.Namespace) -> int:
 
 
 def _cmd_batch(args: argparse.Namespace) -> int:
+    from calib.io import check_output
     from fusion.reconstruction.batch import read_manifest, run_batch, summary_table, write_summary
 
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a folder")
+    out = check_output(args.out, "--out", folder=True)
     jobs = read_manifest(args.manifest, out)
     out.mkdir(parents=True, exist_ok=True)
     rows = run_batch(jobs, workers=args.workers, dask=args.dask, threads=args.threads)

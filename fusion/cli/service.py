@@ -29,6 +29,16 @@ def _add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--http-host", help="HTTP bind address (default 127.0.0.1)")
     p.add_argument("--http-port", type=int, help="HTTP port (default 18980; 0 = any free)")
     p.add_argument("--no-http", action="store_true", help="serve OpenIGTLink only")
+    p.add_argument("--plus", action="append", default=[], metavar="HOST:PORT",
+                   help="also take frames and poses from this PlusServer, as its client "
+                   "(repeatable, one source each; reconnects when it goes away); give the "
+                   "service a --port other than PlusServer's (both default to 18944)")
+    p.add_argument("--plus-image", metavar="DEVICE", help="IMAGE device taken from PlusServer "
+                   "(default: the session's pairing.image_device, else any; PlusServer's is "
+                   "e.g. Image_Reference)")
+    p.add_argument("--plus-pose", metavar="DEVICE", help="TRANSFORM device from PlusServer that "
+                   "is the flange pose, e.g. ProbeToReference (default: the session's "
+                   "pairing.pose_device; needed when that is empty)")
     p.add_argument("--verbose", action="store_true", help="log every connection and rejection")
     p.set_defaults(func=serve)
 
@@ -40,7 +50,8 @@ def add_serve_command(sub: argparse._SubParsersAction) -> None:
         "(TRANSFORM) over OpenIGTLink, register each frame to the session's 3D US volume and "
         "send back the CT's and the target's pose in the puncture robot base (TRANSFORM, RAS "
         "'to parent' for 3D Slicer) with STRING status messages; HTTP offers /healthz, "
-        "/status and POST /register. Prints one JSON line when listening; stops on SIGINT or "
+        "/status and POST /register. With --plus it also connects to PlusServer and takes "
+        "its tracked frames. Prints one JSON line when listening; stops on SIGINT or "
         "SIGTERM. Every request and result is stored in DIR/store.sqlite.")
     _add_serve_arguments(p)
 
@@ -52,10 +63,17 @@ def serve(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
+    if (args.plus_image or args.plus_pose) and not args.plus:
+        raise ValueError("--plus-image, --plus-pose: only with --plus HOST:PORT")
     session = load_session(args.session)
     service = RegistrationService(session, igtl_host=args.host, igtl_port=args.port,
                                   http_host=args.http_host, http_port=args.http_port,
-                                  http=False if args.no_http else None)
+                                  http=False if args.no_http else None, plus=args.plus,
+                                  plus_image_device=args.plus_image,
+                                  plus_pose_device=args.plus_pose)
+    warning = service.exposure_warning()
+    if warning:  # serve anyway: the operator may mean it (a closed OR network)
+        print(f"usnav serve: warning: {warning}", file=sys.stderr, flush=True)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT,
                                                                      signal.SIGTERM)}
@@ -66,6 +84,7 @@ def serve(args: argparse.Namespace) -> int:
         print(json.dumps({"event": "listening", "session": session.name,
                           "igtl": f"{host}:{port}",
                           "http": None if http is None else f"{http[0]}:{http[1]}",
+                          "plus": [source.address for source in service.plus],
                           "resumed_from_request": service.engine.resumed_from}), flush=True)
         while not stop.wait(0.5):
             pass
@@ -127,9 +146,10 @@ def add_session_commands(what: argparse._SubParsersAction) -> None:
 def _session_create(args: argparse.Namespace) -> int:
     import SimpleITK as sitk
 
-    from calib.io import read_markups, read_transform
+    from calib.io import check_output, read_markups, read_transform
     from fusion.service.session import create_session
 
+    check_output(args.out, "--out", folder=True, parents=False)
     us3d_from_ct = read_transform(args.us3d_from_ct)
     if_from_us2d = read_transform(args.if_from_us2d)
     pb_from_ib = read_transform(args.pb_from_ib)

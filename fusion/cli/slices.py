@@ -10,11 +10,13 @@ us3d_from_ct``.
 from __future__ import annotations
 
 import argparse
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from calib.io.numbers import parse_numbers
-from fusion.slice_io import overlay_figure, read_fan_mask, read_named_transform, read_us2d
+from fusion.choices import DEFAULT_MAX_MOTION, SIMILARITIES, SLICE_PRESETS
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["add_register_commands"]
 
@@ -24,6 +26,8 @@ __all__ = ["add_register_commands"]
 
 
 def _spacing_arg(text: str | None) -> np.ndarray | None:
+    import numpy as np
+
     if text is None:
         return None
     sp = parse_numbers(text, "--spacing", (1, 2), positive=True)
@@ -36,19 +40,41 @@ def _read_volume(path: str):
     return read_image(path, "3D US volume")
 
 
+def _rigid_arg(path: str, flag: str, name: str) -> np.ndarray:
+    """A rigid transform from the file given as ``flag``; errors name the flag and the file."""
+    from calib import transforms as tf
+    from calib.io import about_flag
+    from fusion.slice_io import read_named_transform
+
+    with about_flag(flag):
+        matrix = read_named_transform(path, name)
+    return tf.check_rigid(matrix, f"{flag} {path}")
+
+
+def _euler_start(path: str) -> np.ndarray:
+    """``--init-transform``: the start parameters of a rigid us2d_from_us3d file."""
+    from calib import transforms as tf
+
+    return tf.euler_from_transform(_rigid_arg(path, "--init-transform", "us2d_from_us3d"))
+
+
 # --------------------------------------------------------------------------- register
 
 
 def _register_slice(args: argparse.Namespace) -> int:
+    import numpy as np
     import torch
 
-    from calib import transforms as tf
-    from calib.io import atomic_write
+    from calib.io import atomic_write, check_output
     from calib.io.json_text import dumps, jsonable
     from fusion import mrf, slicing
+    from fusion.slice_io import overlay_figure, read_fan_mask, read_us2d
 
     if args.init is not None and args.init_transform is not None:
         raise ValueError("--init and --init-transform: give one or the other")
+    for flag, path in (("--out", args.out), ("--overlay", args.overlay)):
+        if path:
+            check_output(path, flag)  # fail now, not after the registration
     if args.threads is not None:
         if args.threads < 1:
             raise ValueError(f"--threads: expected a positive integer, got {args.threads}")
@@ -58,7 +84,7 @@ def _register_slice(args: argparse.Namespace) -> int:
     fan = read_fan_mask(args.fan_mask, pixels.shape) if args.fan_mask else None
     volume = slicing.check_volume(_read_volume(args.us3d), str(args.us3d))
     if args.init_transform is not None:
-        init = tf.euler_from_transform(read_named_transform(args.init_transform, "us2d_from_us3d"))
+        init = _euler_start(args.init_transform)
     elif args.init is not None:
         init = parse_numbers(args.init, "--init", 6)
     else:
@@ -67,9 +93,12 @@ def _register_slice(args: argparse.Namespace) -> int:
         max_motion = None
     else:
         max_motion = parse_numbers(args.max_motion, "--max-motion", 2)
-    result = mrf.register_slice(volume, pixels, sp, init, preset=args.preset,
-                                similarity=args.similarity, mask=fan, max_motion=max_motion,
-                                seed=args.seed, device=args.device)
+    from calib.progress import heartbeat
+
+    with heartbeat("register slice"):  # the pyramid and the search: a line every 5 s
+        result = mrf.register_slice(volume, pixels, sp, init, preset=args.preset,
+                                    similarity=args.similarity, mask=fan,
+                                    max_motion=max_motion, seed=args.seed, device=args.device)
     doc = result.to_dict()
     doc = {"transforms": {"us2d_from_us3d": {"matrix": result.us2d_from_us3d.tolist(),
                                              "units": "mm"}},
@@ -98,12 +127,13 @@ def _register_slice(args: argparse.Namespace) -> int:
 
 
 def _register_fuse(args: argparse.Namespace) -> int:
-    from calib import transforms as tf
-    from calib.io import write_transforms_json
+    from calib.io import check_output, write_transforms_json
     from calib.io.json_text import dumps
 
-    a = tf.check_rigid(read_named_transform(args.us2d_from_us3d, "us2d_from_us3d"))
-    b = tf.check_rigid(read_named_transform(args.us3d_from_ct, "us3d_from_ct"))
+    if args.out:
+        check_output(args.out, "--out")
+    a = _rigid_arg(args.us2d_from_us3d, "--us2d-from-us3d", "us2d_from_us3d")
+    b = _rigid_arg(args.us3d_from_ct, "--us3d-from-ct", "us3d_from_ct")
     us2d_from_ct = a @ b
     meta = {"equation": "us2d_from_ct = us2d_from_us3d @ us3d_from_ct (seed 003 eq. 1)",
             "us2d_from_us3d": str(args.us2d_from_us3d), "us3d_from_ct": str(args.us3d_from_ct)}
@@ -118,8 +148,6 @@ def _register_fuse(args: argparse.Namespace) -> int:
 
 def add_register_commands(sub: argparse._SubParsersAction) -> None:
     """``usnav register slice`` and ``usnav register fuse``."""
-    from fusion import mrf
-
     s = sub.add_parser(
         "slice", help="2D US to 3D US: us2d_from_us3d (seed 003 Alg. 1, or multi-start)",
         description="Find the rigid us2d_from_us3d that makes the 2D US image match the slice "
@@ -140,11 +168,11 @@ def add_register_commands(sub: argparse._SubParsersAction) -> None:
                    "reference breath-hold; write --init=-0.1,... when it starts with '-'")
     s.add_argument("--init-transform", help="start as a 4x4 us2d_from_us3d file (.json, .tfm, "
                    ".txt); default identity")
-    s.add_argument("--preset", choices=sorted(mrf.PRESETS), default="fast",
+    s.add_argument("--preset", choices=sorted(SLICE_PRESETS), default="fast",
                    help="fast (default) or paper (seed 003's settings exactly; minutes to hours)")
-    s.add_argument("--similarity", choices=mrf.SIMILARITIES, default="ssd",
+    s.add_argument("--similarity", choices=SIMILARITIES, default="ssd",
                    help="ssd (seed 003) or ncc (images whose gain differs)")
-    s.add_argument("--max-motion", default=",".join(str(v) for v in mrf.DEFAULT_MAX_MOTION),
+    s.add_argument("--max-motion", default=",".join(str(v) for v in DEFAULT_MAX_MOTION),
                    help="prior: farthest each parameter may move from the start, ROT_RAD,"
                    "TRANS_MM (default %(default)s), or 'none'")
     s.add_argument("--seed", type=int, default=0, help="seed of the pixel subsets (0)")

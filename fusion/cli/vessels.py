@@ -14,8 +14,6 @@ import json
 import sys
 from pathlib import Path
 
-from calib.io.json_text import jsonable
-
 __all__ = ["add_register_commands"]
 
 
@@ -86,6 +84,16 @@ def _write_json(path: str | Path, doc: dict) -> Path:
     return path
 
 
+def _check_outputs(args: argparse.Namespace, files: tuple[str, ...], folders=()) -> None:
+    """Refuse unusable output names (``files``, ``folders``: flags) before any work is done."""
+    from calib.io import check_output
+
+    for flag in files + tuple(folders):
+        path = getattr(args, flag.lstrip("-").replace("-", "_"))
+        if path:
+            check_output(path, flag, folder=flag in folders)
+
+
 def _progress(quiet: bool):
     if quiet:
         return None
@@ -99,11 +107,13 @@ def _progress(quiet: bool):
 
 
 def _register_vessels(args: argparse.Namespace) -> int:
-    from calib.io import read_transform, write_itk_transform, write_transforms_json
+    from calib.io import about_flag, read_transform, write_itk_transform, write_transforms_json
+    from calib.io.json_text import jsonable
     from fusion.pointsets import read_points, write_points
     from fusion.vessel_registration import landmark_tre, register_vessels
     from fusion.vessels import dice, load_mask
 
+    _check_outputs(args, ("--out", "--transform-out"), ("--points-out",))
     ct = _read_volume(args.ct, "CT")
     us = _read_volume(args.us3d, "3D US")
     ct_mask = load_mask(args.ct_mask, ct, "CT vessel mask") if args.ct_mask else None
@@ -115,12 +125,18 @@ def _register_vessels(args: argparse.Namespace) -> int:
             if args.ct_reference_mask else None,
             "us": load_mask(args.us_reference_mask, us, "US reference mask")
             if args.us_reference_mask else None}
-    init = read_transform(args.init) if args.init else None
+    init = None
+    if args.init:
+        with about_flag("--init"):
+            init = read_transform(args.init)
     if args.points < 3:
         raise ValueError(f"--points: need at least 3 points per surface, got {args.points}")
-    reg = register_vessels(ct, us, ct_mask, us_mask, points=args.points, w=args.w,
-                           method=args.method, init=init, seed=args.seed, device=args.device,
-                           ct_liver_mask=liver)
+    from calib.progress import heartbeat
+
+    with heartbeat("register vessels"):  # segmentation, surface points and CPD: a line every 5 s
+        reg = register_vessels(ct, us, ct_mask, us_mask, points=args.points, w=args.w,
+                               method=args.method, init=init, seed=args.seed,
+                               device=args.device, ct_liver_mask=liver)
     summary = reg.summary()
     summary["ct"] = str(args.ct)
     summary["us3d"] = str(args.us3d)
@@ -155,14 +171,21 @@ def _register_vessels(args: argparse.Namespace) -> int:
 
 
 def _register_points(args: argparse.Namespace) -> int:
-    from calib.io import read_transform, write_itk_transform
+    from calib.io import about_flag, read_transform, write_itk_transform
+    from calib.io.json_text import jsonable
     from calib.transforms import apply
     from fusion.cpd import rigid_cpd
     from fusion.pointsets import read_points, write_points
 
-    fixed = read_points(args.fixed)
-    moving = read_points(args.moving)
-    init = read_transform(args.init) if args.init else None
+    _check_outputs(args, ("--out", "--transform-out", "--moved-out"))
+    with about_flag("--fixed"):
+        fixed = read_points(args.fixed)
+    with about_flag("--moving"):
+        moving = read_points(args.moving)
+    init = None
+    if args.init:
+        with about_flag("--init"):
+            init = read_transform(args.init)
     result = rigid_cpd(fixed, moving, scale=args.scale, w=args.w, method=args.method,
                        init=init, starts=args.starts, max_iterations=args.max_iterations,
                        tolerance=args.tolerance, device=args.device, seed=args.seed,

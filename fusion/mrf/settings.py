@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from fusion import slicing
+from fusion.choices import DEFAULT_MAX_MOTION, SIMILARITIES, SLICE_PRESETS
 
 __all__ = [
     "LevelSettings",
@@ -28,12 +29,9 @@ __all__ = [
     "with_levels",
 ]
 
-SIMILARITIES = ("ssd", "ncc")
 MAX_LABELS = 11  # k⁶ labellings are enumerated: 11⁶ ≈ 1.8 million
-# Prior (seed 003 §IV-C): labels stay within this of the start, per parameter.
-# 20 mm covers the largest liver excursion of seed 003 eq. 7 (|a| = |(15, 7.5, 10)|
-# = 19.5 mm); 0.6 rad is the largest rotation deviation of its §V-B protocol.
-DEFAULT_MAX_MOTION = (0.6, 20.0)
+# SIMILARITIES and the prior's DEFAULT_MAX_MOTION are fusion.choices' (the command line shows
+# them without loading torch)
 
 
 @dataclass(frozen=True)
@@ -124,22 +122,25 @@ class SearchSettings:
 
 _PAPER_RADII = ((4, 0.2, 5.0), (2, 0.15, 3.0), (1, 0.1, 1.0))
 
-PRESETS: dict[str, SearchSettings] = {
-    "paper": SearchSettings(
-        "paper", labels=5, shrink=0.1,
-        levels=tuple(LevelSettings(f, r, t, max_iterations=200, patience=30)
-                     for f, r, t in _PAPER_RADII)),
-    "fast": SearchSettings(
-        "fast", labels=5, shrink=0.1,
-        levels=(LevelSettings(8, 0.2, 5.0, max_iterations=0, pixels=800, refine_iterations=10,
-                              global_candidates=4096, global_keep=32, keep=8),
-                LevelSettings(4, 0.2, 5.0, max_iterations=0, pixels=2000,
-                              refine_iterations=10, keep=3),
-                LevelSettings(2, 0.15, 3.0, max_iterations=0, pixels=2000,
-                              refine_iterations=10, keep=2),
-                LevelSettings(1, 0.1, 1.0, max_iterations=0, pixels=8000,
-                              refine_iterations=10, keep=2))),
+_SEARCHES = {  # labels k, shrink λ and the levels of each preset
+    "paper": {"labels": 5, "shrink": 0.1,
+              "levels": tuple(LevelSettings(f, r, t, max_iterations=200, patience=30)
+                              for f, r, t in _PAPER_RADII)},
+    "fast": {"labels": 5, "shrink": 0.1,
+             "levels": (LevelSettings(8, 0.2, 5.0, max_iterations=0, pixels=800,
+                                      refine_iterations=10, global_candidates=4096,
+                                      global_keep=32, keep=8),
+                        LevelSettings(4, 0.2, 5.0, max_iterations=0, pixels=2000,
+                                      refine_iterations=10, keep=3),
+                        LevelSettings(2, 0.15, 3.0, max_iterations=0, pixels=2000,
+                                      refine_iterations=10, keep=2),
+                        LevelSettings(1, 0.1, 1.0, max_iterations=0, pixels=8000,
+                                      refine_iterations=10, keep=2))},
 }
+# the presets are the names of fusion.choices.SLICE_PRESETS (the command line lists them
+# without loading torch), in its order
+PRESETS: dict[str, SearchSettings] = {name: SearchSettings(name, **_SEARCHES[name])
+                                      for name in SLICE_PRESETS}
 
 
 def resolve_settings(preset) -> SearchSettings:

@@ -10,14 +10,17 @@ planned target are in the puncture robot's base (eq. 1/8).
 - :mod:`.session` — the session folder and ``create_session``/``load_session``;
 - :mod:`.protocol` — OpenIGTLink framing and message bodies;
 - :mod:`.igtl_server` — the multi-client selector loop;
+- :mod:`.plus_client` — frames from PlusServer, as its client (``usnav serve --plus``);
 - :mod:`.http_api` — ``/healthz``, ``/status``, ``POST /register``;
 - :mod:`.store` — the SQLite record of every request and result;
+- :mod:`.lock` — one running service per session folder (``flock``);
 - :mod:`.engine` — warm start, the transform chain, newest frame wins;
 - :mod:`.registration` — the registration interface and its MRF implementation;
 - :mod:`.service` — all of it together (:class:`RegistrationService`).
 
 Elsewhere, by kind: the simulated case with ground truth is
-:mod:`fusion.phantoms.service_case`, the commands ``usnav serve`` and
+:mod:`fusion.phantoms.service_case` (a stand-in PlusServer replaying it or a
+recording, :mod:`fusion.phantoms.plus_replay`), the commands ``usnav serve`` and
 ``usnav session`` are :mod:`fusion.cli.service`, ``usnav bench service`` is
 :mod:`fusion.bench.service`.
 """

@@ -4,12 +4,16 @@ pyigtl's ``OpenIGTLinkClient`` keeps only the newest message per device name
 and polls its socket every 10 ms, which hides how many answers came and when.
 The benchmark and the tests need both, so this client reads on its own
 thread with :class:`~fusion.service.protocol.FrameDecoder` (CRC checked) and
-records ``(perf_counter time, message)`` for each message.
+records ``(perf_counter time, message)`` for each message. The reader waits
+on a selector, never by changing the socket's timeout: that timeout is
+shared with :meth:`RecordingClient.send`, whose ``sendall`` of a large frame
+may legitimately wait for the server to read.
 """
 
 from __future__ import annotations
 
 import json
+import selectors
 import socket
 import threading
 import time
@@ -24,6 +28,7 @@ class RecordingClient:
     """Connect to ``(host, port)``; :meth:`send` raw bytes; :meth:`wait_for` a message."""
 
     def __init__(self, host: str, port: int, timeout: float = 10.0):
+        # ``timeout`` bounds connecting and each ``send`` (sendall's whole duration).
         self.sock = socket.create_connection((host, port), timeout=timeout)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.received: list[tuple[float, RawMessage]] = []
@@ -36,13 +41,26 @@ class RecordingClient:
         self._thread.start()
 
     def _read(self) -> None:
-        self.sock.settimeout(0.2)
+        sel = selectors.DefaultSelector()
+        try:
+            sel.register(self.sock, selectors.EVENT_READ)
+        except (OSError, ValueError):
+            sel.close()
+            return
+        try:
+            self._read_loop(sel)
+        finally:
+            sel.close()
+
+    def _read_loop(self, sel: selectors.BaseSelector) -> None:
         while not self._stop:
             try:
-                data = self.sock.recv(1 << 20)
-            except TimeoutError:
+                if not sel.select(timeout=0.2):
+                    continue  # nothing yet: look at _stop again
+                data = self.sock.recv(1 << 20)  # readable: returns at once
+            except (BlockingIOError, InterruptedError, TimeoutError):
                 continue
-            except OSError:
+            except (OSError, ValueError):
                 data = b""
             now = time.perf_counter()
             with self._cond:

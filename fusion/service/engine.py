@@ -18,16 +18,26 @@ ib_from_us3d``.
 registration takes, so one slot holds the newest unregistered frame and a
 new frame replaces it (the replaced one is counted and recorded as
 ``dropped``; nothing queues without bound). Each frame is paired with the
-flange pose nearest in time; a pair further apart than ``max_dt_s`` is
-refused. A pose that has not arrived yet is waited for, up to ``wait_s``.
+flange pose nearest in time among the poses of its own connection (of every
+connection with ``across_connections``), kept per source and robust to a
+sender's clock stepping back (:mod:`.pairing`); a pair further apart than
+``max_dt_s`` is refused. A pose that has not arrived yet is waited for, up to
+``wait_s``.
+
+Every registered frame goes through the pose-consistency check
+(:mod:`.consistency`): a result whose flange pose jumped since the last
+accepted one, or whose similarity is much worse than recent good ones, gets
+status ``doubtful`` instead of ``ok``. It is stored as ``doubtful`` (the
+reasons in the ``error`` column), counted (``doubtful``; ``registered``
+counts ok and doubtful results alike), kept as ``last_doubtful`` in the stats,
+and never becomes the warm start, ``last`` or the consistency references;
+the service answers it without the TRANSFORMs (:mod:`.service`).
 """
 
 from __future__ import annotations
 
-import bisect
 import hashlib
 import logging
-import math
 import threading
 import time
 from collections import deque
@@ -37,6 +47,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.transforms import apply, check_rigid, invert
+from fusion.service.consistency import Consistency
+from fusion.service.pairing import Pose, PoseBuffer
 from fusion.service.registration import RegisterFn
 from fusion.service.session import Session
 from fusion.service.store import Store
@@ -48,7 +60,11 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class Frame:
-    """A received 2D frame: pixels (rows, columns), spacing (sx, sy) mm, header timestamp."""
+    """A received 2D frame: pixels (rows, columns), spacing (sx, sy) mm, header timestamp.
+
+    ``pixels`` are float32 (what the registration takes); ``raw_pixels``, when
+    given, the same pixels in the sender's scalar type (what is echoed back).
+    """
 
     request_id: int
     pixels: np.ndarray
@@ -58,21 +74,12 @@ class Frame:
     source: str
     client_id: int | None = None
     received: float = field(default_factory=time.monotonic)
-
-
-@dataclass
-class Pose:
-    """A received flange pose ``ib_from_if`` (usnav's LPS convention) with its timestamp."""
-
-    request_id: int
-    ib_from_if: np.ndarray
-    timestamp: float
-    checksum: str
+    raw_pixels: np.ndarray | None = None
 
 
 @dataclass
 class Outcome:
-    """What became of one frame; ``status`` is ``ok`` or ``error``."""
+    """What became of one frame: ``ok``, ``doubtful`` (``doubts`` say why) or ``error``."""
 
     request_id: int
     timestamp: float
@@ -90,6 +97,7 @@ class Outcome:
     registration_s: float | None = None
     latency_s: float | None = None
     details: dict = field(default_factory=dict)
+    doubts: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
         def arr(a):
@@ -103,7 +111,7 @@ class Outcome:
             "pb_from_ct": arr(self.pb_from_ct), "entry_pb": arr(self.entry_pb),
             "target_pb": arr(self.target_pb), "similarity": self.similarity,
             "registration_s": self.registration_s, "latency_s": self.latency_s,
-            "details": self.details,
+            "details": self.details, "doubts": list(self.doubts),
         }
 
 
@@ -134,11 +142,13 @@ class Engine:
         self._stats_lock = threading.Lock()
         self.ib_from_us3d = session.ib_from_us3d.copy()
         self.last: Outcome | None = None
+        self.last_doubtful: Outcome | None = None
         self.resumed_from: int | None = None
         self.latencies: deque[float] = deque(maxlen=1000)
         self.registration_times: deque[float] = deque(maxlen=1000)
         self.counters = {"frames": 0, "poses": 0, "registered": 0, "errors": 0, "dropped": 0,
-                         "rejected": 0}
+                         "rejected": 0, "doubtful": 0, "clock_steps": 0}
+        self.consistency = Consistency(session.settings.get("consistency"))
         self.started = time.time()
         last = store.last_ok_result(session.checksum)
         if last is not None and last["ib_from_if"] is not None:
@@ -149,6 +159,8 @@ class Engine:
                                       last["us2d_from_us3d"], last["ib_from_if"],
                                       last["similarity"], last["registration_s"])
             self.last.pose_request_id = last["pose_request_id"]
+            # The pose's time on the sender's clock is not stored: only the cost carries over.
+            self.consistency.accept(None, None, last["similarity"])
 
     # ---- checks ----------------------------------------------------------------------------
 
@@ -189,7 +201,13 @@ class Engine:
                        registration_s=registration_s)
 
     def register(self, frame: Frame, pose: Pose) -> Outcome:
-        """Register one frame at its pose; the result is in the store when this returns."""
+        """Register one frame at its pose; the result is in the store when this returns.
+
+        The result is ``ok``, or ``doubtful`` when the consistency check
+        (:mod:`.consistency`) doubts it: then it is stored and counted as such
+        and the warm start, ``last`` and the check's references stay those of
+        the last ``ok`` result.
+        """
         with self._lock:
             init = self.warm_start(pose.ib_from_if)
             t0 = time.perf_counter()
@@ -206,21 +224,35 @@ class Engine:
                 text = " ".join(str(exc).split()) or type(exc).__name__
                 return self.fail(frame, f"registration failed: {text}", pose)
             seconds = time.perf_counter() - t0
-            out = self._outcome(frame.request_id, frame.timestamp, "ok", us2d_from_us3d,
+            doubts = self.consistency.doubts(pose.ib_from_if, pose.timestamp, similarity)
+            status = "doubtful" if doubts else "ok"
+            out = self._outcome(frame.request_id, frame.timestamp, status, us2d_from_us3d,
                                 pose.ib_from_if, similarity, seconds)
             out.pose_request_id = pose.request_id
             out.source = frame.source
             out.details = details
+            out.doubts = doubts
             out.latency_s = time.monotonic() - frame.received
             self.store.add_result(
-                self.session.checksum, frame.request_id, "ok",
+                self.session.checksum, frame.request_id, status,
+                error="; ".join(doubts) if doubts else None,
                 pose_request_id=pose.request_id, input_checksum=_input_checksum(frame, pose),
                 us2d_from_us3d=us2d_from_us3d, ib_from_if=pose.ib_from_if,
                 pb_from_ct=out.pb_from_ct, similarity=similarity, registration_s=seconds,
                 latency_s=out.latency_s)
+            if doubts:
+                log.warning("register: frame %s doubtful: %s", frame.request_id,
+                            "; ".join(doubts))
+            else:
+                self.consistency.accept(pose.ib_from_if, pose.timestamp, similarity)
             with self._stats_lock:
-                self.ib_from_us3d = pose.ib_from_if @ self.session.if_from_us2d @ us2d_from_us3d
-                self.last = out
+                if doubts:
+                    self.last_doubtful = out
+                    self.counters["doubtful"] += 1
+                else:
+                    self.ib_from_us3d = (pose.ib_from_if @ self.session.if_from_us2d
+                                         @ us2d_from_us3d)
+                    self.last = out
                 self.counters["registered"] += 1
                 self.registration_times.append(seconds)
             return out
@@ -247,9 +279,14 @@ class Engine:
             self.counters["dropped"] += 1
 
     def reset(self) -> None:
-        """Forget the last registration: the next starts from the session's reference."""
+        """Forget the last registration: the next starts from the session's reference.
+
+        The consistency check forgets its references too (the next frame is not
+        compared with the poses and similarities before the reset).
+        """
         with self._stats_lock:
             self.ib_from_us3d = self.session.ib_from_us3d.copy()
+        self.consistency.reset()
 
     def count(self, key: str, n: int = 1) -> None:
         with self._stats_lock:
@@ -266,6 +303,7 @@ class Engine:
             reg = list(self.registration_times)
             counters = dict(self.counters)
             last = None if self.last is None else self.last.to_json()
+            doubtful = None if self.last_doubtful is None else self.last_doubtful.to_json()
         return {
             "counters": counters,
             "latency_s": {"n": len(lat), "p50": percentile(lat, 50), "p95": percentile(lat, 95),
@@ -273,59 +311,35 @@ class Engine:
             "registration_s": {"n": len(reg), "p50": percentile(reg, 50),
                                "p95": percentile(reg, 95)},
             "last_result": last,
+            "last_doubtful": doubtful,
             "resumed_from_request": self.resumed_from,
         }
 
 
-class _PoseBuffer:
-    """The last poses, ordered by timestamp, with a condition to wait for a new one."""
-
-    def __init__(self, maxlen: int = 512):
-        self._poses: deque[Pose] = deque(maxlen=maxlen)
-        self._times: deque[float] = deque(maxlen=maxlen)
-        self.cond = threading.Condition()
-
-    def add(self, pose: Pose) -> None:
-        with self.cond:
-            if self._times and pose.timestamp < self._times[-1]:
-                # Out of order: keep the buffer sorted (rare; rebuild).
-                items = sorted([*self._poses, pose], key=lambda p: p.timestamp)
-                self._poses.clear()
-                self._times.clear()
-                for p in items[-self._poses.maxlen:]:
-                    self._poses.append(p)
-                    self._times.append(p.timestamp)
-            else:
-                self._poses.append(pose)
-                self._times.append(pose.timestamp)
-            self.cond.notify_all()
-
-    def nearest(self, t: float) -> tuple[Pose | None, float]:
-        """The pose nearest in time to ``t`` and the newest pose's timestamp (caller holds cond)."""
-        if not self._times:
-            return None, -math.inf
-        times = list(self._times)
-        i = bisect.bisect_left(times, t)
-        best = min((j for j in (i - 1, i) if 0 <= j < len(times)),
-                   key=lambda j: abs(times[j] - t))
-        return self._poses[best], times[-1]
-
-
 class FrameScheduler:
-    """The newest frame wins: one slot, a worker thread, pairing with the nearest pose.
+    """The newest frame wins, per connection; connections take turns; one worker thread.
 
-    ``publish(outcome, frame)`` is called from the worker thread for every
-    registered or failed frame (not for dropped ones).
+    Each connection (``Frame.client_id``) has one slot: a frame replaces the
+    one still waiting from its connection, which is dropped. The worker takes
+    the waiting frame of the connection served longest ago, so several
+    clients streaming at once each get their share instead of the last sender
+    of every round winning them all. ``publish(outcome, frame)`` is called
+    from the worker thread for every registered or failed frame (not for
+    dropped ones). ``across_connections`` and ``clock_step_s`` are the pose
+    buffer's (:class:`.pairing.PoseBuffer`).
     """
 
     def __init__(self, engine: Engine, publish: Callable[[Outcome, Frame], None],
-                 max_dt_s: float = 0.05, wait_s: float = 0.25):
+                 max_dt_s: float = 0.05, wait_s: float = 0.25,
+                 across_connections: bool = False, clock_step_s: float = 1.0):
         self.engine = engine
         self.publish = publish
         self.max_dt_s = float(max_dt_s)
         self.wait_s = float(wait_s)
-        self.poses = _PoseBuffer()
-        self._slot: Frame | None = None
+        self.poses = PoseBuffer(clock_step_s=clock_step_s,
+                                across_connections=across_connections)
+        self._slots: dict = {}          # client id -> its newest waiting frame
+        self._served: dict = {}         # client id -> when the worker last took its frame
         self._slot_cond = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -347,7 +361,8 @@ class FrameScheduler:
 
     def submit_frame(self, frame: Frame) -> None:
         with self._slot_cond:
-            replaced, self._slot = self._slot, frame
+            replaced = self._slots.get(frame.client_id)
+            self._slots[frame.client_id] = frame
             self._slot_cond.notify_all()
         if replaced is not None:
             self.engine.drop(replaced)
@@ -355,17 +370,22 @@ class FrameScheduler:
             self.poses.cond.notify_all()
 
     def submit_pose(self, pose: Pose) -> None:
-        self.poses.add(pose)
+        if self.poses.add(pose):
+            self.engine.count("clock_steps")
+
+    def clear_poses(self) -> None:
+        """Forget every flange pose received so far (the ``reset`` command)."""
+        self.poses.clear()
 
     def _newer_frame_waiting(self) -> bool:
         with self._slot_cond:
-            return self._slot is not None
+            return bool(self._slots)
 
     def _pair(self, frame: Frame) -> tuple[Pose | None, str]:
         deadline = time.monotonic() + self.wait_s
         with self.poses.cond:
             while True:
-                pose, newest = self.poses.nearest(frame.timestamp)
+                pose, newest = self.poses.nearest(frame.timestamp, frame.client_id)
                 if pose is not None and abs(pose.timestamp - frame.timestamp) <= self.max_dt_s:
                     return pose, ""
                 remaining = deadline - time.monotonic()
@@ -374,8 +394,11 @@ class FrameScheduler:
                         or self._newer_frame_waiting()):
                     break
                 self.poses.cond.wait(remaining)
+            others = pose is None and self.poses.others_have_poses(frame.client_id)
         if pose is None:
-            return None, "no flange pose (TRANSFORM) received yet"
+            return None, "no flange pose (TRANSFORM) received yet" + (
+                " on this frame's connection (poses of other connections are not used: "
+                "pairing.across_connections is false)" if others else "")
         dt = abs(pose.timestamp - frame.timestamp)
         return None, (f"no flange pose within {1000 * self.max_dt_s:g} ms of the frame "
                       f"(nearest is {1000 * dt:.0f} ms away)")
@@ -383,9 +406,16 @@ class FrameScheduler:
     def _run(self) -> None:
         while not self._stop.is_set():
             with self._slot_cond:
-                while self._slot is None and not self._stop.is_set():
+                while not self._slots and not self._stop.is_set():
                     self._slot_cond.wait(0.5)
-                frame, self._slot = self._slot, None
+                frame = None
+                if self._slots:
+                    client = min(self._slots, key=lambda c: self._served.get(c, -1.0))
+                    frame = self._slots.pop(client)
+                    self._served[client] = time.monotonic()
+                    if len(self._served) > 1024:  # connections come and go: forget old ones
+                        keep = sorted(self._served, key=self._served.get)[-256:]
+                        self._served = {c: self._served[c] for c in keep}
             if frame is None:
                 continue
             self.busy = True

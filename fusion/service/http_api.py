@@ -10,15 +10,25 @@ Routes (JSON answers):
   file, LPS mm as usnav writes it) and optionally ``timestamp``; answers the
   registration (``us2d_from_us3d``, ``pb_from_ct``, target and entry in the
   puncture base, similarity, times) and the same matrices as 3D Slicer's RAS
-  "to parent" ones. The answer is also sent to the OpenIGTLink clients.
+  "to parent" ones. The answer is also sent to the OpenIGTLink clients. A
+  result the pose-consistency check doubts (:mod:`fusion.service.consistency`)
+  is answered 422 with ``status`` ``"doubtful"``, its reasons in ``doubts``
+  and the candidate's numbers but no ``slicer`` matrices (and no TRANSFORM
+  goes to the OpenIGTLink clients); a refused frame is 422 with ``"error"``.
+- ``POST /reset`` — as the STRING command ``reset``: the next registration
+  starts from the session's reference, the consistency check and the pose
+  buffers forget what they had; answers ``{"status": "ok", "command": "reset"}``.
 
 Every route but ``/healthz`` needs ``Authorization: Bearer <token>`` (the
 session's ``token`` file), compared in constant time. A request whose
 ``Content-Length`` exceeds ``max_request_bytes`` is refused (413) before its
 body is read; bad input is a 4xx with ``{"error": ...}``. An uploaded MHA or
-NRRD must carry its pixels inline: a header pointing at another file
-(``ElementDataFile = /path``, NRRD ``data file:``) is refused, since the
-reader would otherwise open files on the server.
+NRRD is decoded by the strict reader of :mod:`fusion.service.upload`: it must
+carry its pixels inline (a header pointing at another file is refused, since
+a reader would otherwise open files on the server), its declared size is
+checked against the session's frame before anything is inflated, and a
+mirrored frame is flipped into its +x/+y order. The pose JSON is bounded in
+size (``MAX_JSON_BYTES``) and nesting (``MAX_JSON_DEPTH``).
 
 Written on the standard library's :class:`http.server.ThreadingHTTPServer`
 (RFC 9110 semantics, RFC 6750 bearer tokens, RFC 7578 multipart form data
@@ -32,26 +42,27 @@ import hmac
 import json
 import logging
 import math
-import tempfile
+import re
 import threading
 import time
 from email import policy
 from email.parser import BytesParser
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path
 
 import numpy as np
-import SimpleITK as sitk
 
 from calib.io.transform_files import lps_to_ras
 from calib.transforms import check_rigid, make_transform
 from fusion.service.protocol import checksum
+from fusion.service.upload import MAX_PIXEL_BYTES, UploadError, decode_upload
 
 __all__ = ["HTTPService", "read_upload_image", "parse_pose"]
 
 log = logging.getLogger(__name__)
 
-_HEADER_SCAN = 64 * 1024
+MAX_JSON_BYTES = 256 * 1024  # a pose, or a usnav transforms file holding it
+MAX_JSON_DEPTH = 32  # a transforms file nests 5 deep
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
 
 
 class HTTPError(Exception):
@@ -61,65 +72,43 @@ class HTTPError(Exception):
         self.message = message
 
 
-def _check_inline(data: bytes) -> str:
-    """``".nrrd"`` or ``".mha"`` for a self-contained file; raises :class:`HTTPError` otherwise."""
-    head = data[:_HEADER_SCAN]
-    if head.startswith(b"NRRD000"):
-        end = head.find(b"\n\n")
-        header = head if end < 0 else head[:end]
-        for line in header.split(b"\n"):
-            key = line.split(b":", 1)[0].strip().lower()
-            if key in (b"data file", b"datafile"):
-                raise HTTPError(400, "image: NRRD header names a separate data file; upload an "
-                                "NRRD with its data attached")
-        return ".nrrd"
-    if b"ObjectType" in head or b"NDims" in head:
-        for line in head.split(b"\n"):
-            if line.strip().startswith(b"ElementDataFile"):
-                value = line.split(b"=", 1)[1].strip() if b"=" in line else b""
-                if value != b"LOCAL":
-                    raise HTTPError(400, "image: MHA header names a separate data file "
-                                    f"({value[:40]!r}); upload an .mha with LOCAL data")
-                return ".mha"
-        raise HTTPError(400, "image: MHA header has no 'ElementDataFile = LOCAL' line")
-    raise HTTPError(415, "image: not an NRRD or MHA file (expected the NRRD0004 magic or a "
-                    "MetaImage header)")
+def read_upload_image(data: bytes, size=None, max_bytes: int = MAX_PIXEL_BYTES
+                      ) -> tuple[np.ndarray, tuple[float, float]]:
+    """Pixels (rows, columns) float32 and spacing (sx, sy) of an uploaded NRRD/MHA frame.
+
+    Decoded by :func:`fusion.service.upload.decode_upload` (self-contained
+    files only, sizes checked before inflating, mirrored frames flipped);
+    ``size`` (cols, rows) is the session's frame size when known.
+    """
+    try:
+        return decode_upload(data, size, max_bytes)
+    except UploadError as exc:
+        raise HTTPError(exc.code, str(exc)) from None
 
 
-def read_upload_image(data: bytes) -> tuple[np.ndarray, tuple[float, float]]:
-    """Pixels (rows, columns) float32 and spacing (sx, sy) of an uploaded NRRD/MHA frame."""
-    if not data:
-        raise HTTPError(400, "image: empty file")
-    suffix = _check_inline(data)
-    with tempfile.TemporaryDirectory(prefix="usnav-upload-") as tmp:
-        path = Path(tmp) / f"frame{suffix}"
-        path.write_bytes(data)
-        try:
-            image = sitk.ReadImage(str(path))
-        except RuntimeError as exc:
-            reason = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unreadable"
-            raise HTTPError(400, f"image: cannot read the {suffix[1:].upper()} file "
-                            f"({reason[:200]})") from None
-    if image.GetNumberOfComponentsPerPixel() != 1:
-        raise HTTPError(400, f"image: {image.GetNumberOfComponentsPerPixel()} components per "
-                        "pixel, expected a grey-level frame")
-    if image.GetDimension() == 3 and image.GetSize()[2] == 1:
-        image = image[:, :, 0]
-    if image.GetDimension() != 2:
-        raise HTTPError(400, f"image: size {list(image.GetSize())}, expected one 2D frame")
-    pixels = sitk.GetArrayFromImage(image).astype(np.float32)
-    spacing = tuple(float(v) for v in image.GetSpacing())
-    if not np.all(np.isfinite(pixels)):
-        raise HTTPError(400, "image: pixels contain NaN or infinite values")
-    return pixels, spacing
+def _json_field(text: bytes | str, field: str):
+    """``json.loads`` of a form field, bounded in size and nesting; :class:`HTTPError` 400."""
+    if len(text) > MAX_JSON_BYTES:
+        raise HTTPError(400, f"{field}: JSON of {len(text)} bytes exceeds the limit of "
+                        f"{MAX_JSON_BYTES}")
+    raw = text.decode("utf-8", "replace") if isinstance(text, bytes) else text
+    depth = deepest = 0
+    for bracket in re.findall(r"[\[\]{}]", _JSON_STRING.sub('""', raw)):
+        depth += 1 if bracket in "[{" else -1
+        deepest = max(deepest, depth)
+    if deepest > MAX_JSON_DEPTH:
+        raise HTTPError(400, f"{field}: JSON nested {deepest} levels deep, more than the limit "
+                        f"of {MAX_JSON_DEPTH}")
+    try:
+        return json.loads(text)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, bad UTF-8, huge integers
+        reason = " ".join(str(exc).split())[:200]
+        raise HTTPError(400, f"{field}: not valid JSON ({reason})") from None
 
 
 def parse_pose(text: bytes | str) -> np.ndarray:
     """``ib_from_if`` from JSON: a 4×4 or 16 numbers, ``{"ib_from_if": ...}``, a transforms file."""
-    try:
-        doc = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise HTTPError(400, f"pose: not valid JSON ({exc})") from None
+    doc = _json_field(text, "pose")
     if isinstance(doc, dict):
         entries = doc.get("transforms", doc)
         entry = entries.get("ib_from_if") if isinstance(entries, dict) else None
@@ -146,8 +135,12 @@ def _form(content_type: str, body: bytes) -> dict[str, bytes]:
     if not content_type.lower().startswith("multipart/form-data"):
         raise HTTPError(415, "POST /register: expected multipart/form-data with 'image' and "
                         "'pose' fields")
-    msg = BytesParser(policy=policy.HTTP).parsebytes(
-        b"Content-Type: " + content_type.encode("latin-1") + b"\r\n\r\n" + body)
+    try:
+        msg = BytesParser(policy=policy.HTTP).parsebytes(
+            b"Content-Type: " + content_type.encode("latin-1") + b"\r\n\r\n" + body)
+    except RecursionError:  # multipart parts nested inside parts, thousands deep
+        raise HTTPError(400, "POST /register: the multipart body nests parts too deeply "
+                        "(send the fields 'image' and 'pose' at its top level)") from None
     if not msg.is_multipart():
         raise HTTPError(400, "POST /register: the multipart body could not be parsed")
     fields: dict[str, bytes] = {}
@@ -227,9 +220,9 @@ class _Handler(BaseHTTPRequestHandler):
                     raise HTTPError(405, "/healthz: use GET")
                 self._send(200, {"ok": True, "service": "usnav"})
                 return
-            if path not in ("/status", "/register"):
+            if path not in ("/status", "/register", "/reset"):
                 raise HTTPError(404, f"no route {path[:80]!r} (routes: /healthz, /status, "
-                                "/register)")
+                                "/register, /reset)")
             self._authorised()
             if path == "/status":
                 if method != "GET":
@@ -237,13 +230,18 @@ class _Handler(BaseHTTPRequestHandler):
                 self._send(200, self.service.status())
                 return
             if method != "POST":
-                raise HTTPError(405, "/register: use POST")
+                raise HTTPError(405, f"{path}: use POST")
+            if path == "/reset":
+                self.close_connection = True  # any body is not read: not a next request
+                self.service.reset()
+                self._send(200, {"status": "ok", "command": "reset"})
+                return
             self._register(self._body())
         except HTTPError as exc:
             self.close_connection = True  # the unread body (if any) must not be parsed as a request
             extra = {"WWW-Authenticate": 'Bearer realm="usnav"'} if exc.code == 401 else None
             if exc.code == 405:
-                extra = {"Allow": "POST" if path == "/register" else "GET"}
+                extra = {"Allow": "POST" if path in ("/register", "/reset") else "GET"}
             self._send(exc.code, {"error": exc.message}, extra)
         except Exception:  # a bug must not kill the server thread
             log.exception("http %s %s", method, path)
@@ -255,7 +253,8 @@ class _Handler(BaseHTTPRequestHandler):
         for name in ("image", "pose"):
             if name not in fields:
                 raise HTTPError(400, f"POST /register: missing form field {name!r}")
-        pixels, spacing = read_upload_image(fields["image"])
+        pixels, spacing = read_upload_image(fields["image"],
+                                            self.service.session.settings["image"]["size"])
         ib_from_if = parse_pose(fields["pose"])
         timestamp = time.time()
         if "timestamp" in fields:

@@ -9,19 +9,35 @@ sockets, one thread): any bind address, up to ``max_clients`` clients,
 :class:`~fusion.service.protocol.FrameDecoder` per connection (CRC checked,
 body size bounded), a timeout for a client that stops mid-message, and an
 outgoing buffer per client with a cap, so a client that stops reading is
-dropped instead of making the service queue without bound. Other threads
+dropped instead of making the service queue without bound.
+
+Against idle and hostile peers: a message must arrive whole within
+``body_timeout_s`` of its first byte (a peer dripping bytes is closed, not
+only one that stops), a connection that completes no message for
+``idle_timeout_s`` and takes none of the answers sent to it meanwhile is
+closed (3D Slicer only listens when PlusServer feeds the frames), one
+address holds at most
+``max_clients_per_address`` of the ``max_clients`` slots, ``allow`` (IP
+addresses and CIDR networks; empty = any) is checked at accept, and with a
+``secret`` a client's first message must be the STRING :data:`AUTH_DEVICE`
+carrying it (compared in constant time); any other message before that is
+answered with an error and the connection closed, and broadcasts go only
+to authenticated clients. Other threads
 hand messages over with :meth:`IGTLServer.send` / :meth:`IGTLServer.broadcast`;
 a socket pair wakes the loop.
 
 The loop calls a handler's ``on_message(client, RawMessage)``,
 ``on_error(client, ProtocolError)`` and ``on_disconnect(client,
 pending)`` (``pending`` describes a message cut off by the disconnect, or is
-None). Exceptions a handler raises are caught and logged: one bad message
-never stops the loop.
+None), and ``on_authenticated(client, RawMessage)`` after a correct secret.
+Exceptions a handler raises are caught and logged: one bad message never
+stops the loop.
 """
 
 from __future__ import annotations
 
+import hmac
+import ipaddress
 import logging
 import selectors
 import socket
@@ -29,18 +45,59 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from fusion.service.protocol import DEFAULT_MAX_BODY_BYTES, FrameDecoder, ProtocolError
+from fusion.service.protocol import (
+    DEFAULT_MAX_BODY_BYTES,
+    FrameDecoder,
+    MessageError,
+    ProtocolError,
+    parse_string,
+)
 
-__all__ = ["Client", "IGTLServer"]
+__all__ = ["AUTH_DEVICE", "Client", "IGTLServer", "is_loopback", "parse_networks"]
 
 log = logging.getLogger(__name__)
 
 _READ_CHUNK = 1 << 20
+AUTH_DEVICE = "usnavAuth"  # the STRING device a client sends the secret on
+
+
+def parse_networks(values, name: str = "igtl.allow") -> list:
+    """IP addresses and CIDR networks (``"10.0.0.0/24"``) as :mod:`ipaddress` networks."""
+    if not isinstance(values, list | tuple):
+        raise ValueError(f"settings {name}: expected a list of IP addresses or networks, "
+                         f"got {values!r}")
+    out = []
+    for v in values:
+        try:
+            out.append(ipaddress.ip_network(v.strip(), strict=False))
+        except (AttributeError, ValueError):
+            raise ValueError(f"settings {name}: {v!r} is not an IP address or network "
+                             "(e.g. '127.0.0.1' or '10.0.0.0/24')") from None
+    return out
+
+
+def _peer_ip(host: str):
+    """The peer's address, an IPv4-mapped IPv6 one as IPv4; None if it does not parse."""
+    try:
+        ip = ipaddress.ip_address(host.split("%", 1)[0])
+    except ValueError:
+        return None
+    if ip.version == 6 and ip.ipv4_mapped is not None:
+        return ip.ipv4_mapped
+    return ip
+
+
+def is_loopback(host: str) -> bool:
+    """True for a bind address only this machine can reach (127.0.0.0/8, ::1, localhost)."""
+    if host.strip().lower() == "localhost":
+        return True
+    ip = _peer_ip(host.strip())
+    return ip is not None and ip.is_loopback
 
 
 @dataclass(eq=False)
 class Client:
-    """One connected peer; ``name`` is ``host:port`` as seen by the server."""
+    """One connected peer; ``name`` is ``host:port`` as seen by the server, ``host`` its IP."""
 
     id: int
     sock: socket.socket
@@ -49,6 +106,11 @@ class Client:
     outbuf: bytearray = field(default_factory=bytearray)
     closing: bool = False
     connected_at: float = field(default_factory=time.time)
+    host: str = ""
+    authenticated: bool = True
+    last_message: float = field(default_factory=time.monotonic)  # a whole message completed
+    last_delivered: float = field(default_factory=time.monotonic)  # it took bytes we sent
+    message_started: float = field(default_factory=time.monotonic)  # first byte of pending one
 
 
 class IGTLServer:
@@ -56,13 +118,19 @@ class IGTLServer:
 
     def __init__(self, handler, host: str = "127.0.0.1", port: int = 18944,
                  max_clients: int = 16, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
-                 body_timeout_s: float = 5.0, max_outbuf_bytes: int = 64 * 1024 * 1024):
+                 body_timeout_s: float = 5.0, max_outbuf_bytes: int = 64 * 1024 * 1024,
+                 idle_timeout_s: float = 30.0, max_clients_per_address: int = 4,
+                 allow=(), secret: str = ""):
         self.handler = handler
         self.host, self.port = host, int(port)
         self.max_clients = int(max_clients)
         self.max_body_bytes = int(max_body_bytes)
         self.body_timeout_s = float(body_timeout_s)
         self.max_outbuf_bytes = int(max_outbuf_bytes)
+        self.idle_timeout_s = float(idle_timeout_s)
+        self.max_clients_per_address = int(max_clients_per_address)
+        self.allow = parse_networks(list(allow))
+        self.secret = str(secret or "")
         self._clients: dict[int, Client] = {}
         self._lock = threading.Lock()
         self._next_id = 1
@@ -110,7 +178,8 @@ class IGTLServer:
     @property
     def clients(self) -> list[dict]:
         with self._lock:
-            return [{"id": c.id, "peer": c.name, "connected_at": c.connected_at}
+            return [{"id": c.id, "peer": c.name, "connected_at": c.connected_at,
+                     "authenticated": c.authenticated}
                     for c in self._clients.values()]
 
     # ---- sending (any thread) --------------------------------------------------------------
@@ -126,9 +195,9 @@ class IGTLServer:
         return True
 
     def broadcast(self, data: bytes) -> int:
-        """Queue ``data`` for every client; returns how many."""
+        """Queue ``data`` for every authenticated client; returns how many."""
         with self._lock:
-            clients = [c for c in self._clients.values() if not c.closing]
+            clients = [c for c in self._clients.values() if not c.closing and c.authenticated]
             for client in clients:
                 self._queue(client, data)
         if clients:
@@ -193,18 +262,32 @@ class IGTLServer:
             sock, addr = self._listener.accept()
         except (BlockingIOError, OSError):
             return
+        ip = _peer_ip(str(addr[0]))
+        host = str(addr[0]) if ip is None else str(ip)
+        if self.allow and (ip is None or not any(ip in net for net in self.allow
+                                                 if net.version == ip.version)):
+            log.warning("igtl: refused a connection from %s:%s: not in igtl.allow", host,
+                        addr[1])
+            sock.close()
+            return
         sock.setblocking(False)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         with self._lock:
             client = Client(self._next_id, sock, f"{addr[0]}:{addr[1]}",
-                            FrameDecoder(self.max_body_bytes))
+                            FrameDecoder(self.max_body_bytes), host=host,
+                            authenticated=not self.secret)
             self._next_id += 1
-            full = len(self._clients) >= self.max_clients
+            live = [c for c in self._clients.values() if not c.closing]
+            full = len(live) >= self.max_clients
+            crowded = sum(c.host == host for c in live) >= self.max_clients_per_address
             self._clients[client.id] = client
         self._sel.register(sock, selectors.EVENT_READ, client)
-        if full:
-            self._call("on_error", client, ProtocolError(
-                f"the service already has {self.max_clients} clients; closing", fatal=True))
+        if full or crowded:
+            why = (f"the service already has {self.max_clients} clients" if full else
+                   f"{host} already has {self.max_clients_per_address} connections "
+                   "(igtl.max_clients_per_address)")
+            log.warning("igtl: refused %s: %s", client.name, why)
+            self._call("on_error", client, ProtocolError(f"{why}; closing", fatal=True))
             client.closing = True
             return
         self._call("on_connect", client)
@@ -222,14 +305,52 @@ class IGTLServer:
             return
         if client.closing:
             return  # draining towards a close: ignore further input
-        for item in client.decoder.feed(data):
+        dec = client.decoder
+        was_pending = dec.pending
+        items = dec.feed(data)
+        now = time.monotonic()
+        if items:
+            client.last_message = now
+        if dec.pending and (items or not was_pending):
+            client.message_started = now  # this chunk began the message now pending
+        for item in items:
             if isinstance(item, ProtocolError):
                 self._call("on_error", client, item)
-                if item.fatal:
+                if item.fatal or not client.authenticated:
                     client.closing = True
                     break
-            else:
+            elif self._admit(client, item):
                 self._call("on_message", client, item)
+            elif client.closing:
+                break
+
+    def _admit(self, client: Client, raw) -> bool:
+        """True if ``raw`` goes to the handler; handles the secret (:data:`AUTH_DEVICE`)."""
+        h = raw.header
+        if h.message_type == "STRING" and h.device_name == AUTH_DEVICE:
+            try:
+                given = parse_string(raw).encode("utf-8")
+            except MessageError:
+                given = b""
+            if not self.secret or hmac.compare_digest(given, self.secret.encode("utf-8")):
+                client.authenticated = True
+                self._call("on_authenticated", client, raw)
+            else:
+                log.warning("igtl: %s sent a wrong secret; closing", client.name)
+                self._call("on_error", client, ProtocolError(
+                    f"STRING {AUTH_DEVICE!r}: wrong secret; closing the connection", fatal=True,
+                    message_type="STRING", device_name=AUTH_DEVICE))
+                client.closing = True
+            return False
+        if client.authenticated:
+            return True
+        self._call("on_error", client, ProtocolError(
+            f"{h.message_type} {h.device_name!r}: not authenticated: the first message must be "
+            f"a STRING on device {AUTH_DEVICE!r} carrying the session's igtl.secret; closing "
+            "the connection", fatal=True, message_type=h.message_type,
+            device_name=h.device_name))
+        client.closing = True
+        return False
 
     def _flush(self, client: Client) -> None:
         with self._lock:
@@ -243,6 +364,7 @@ class IGTLServer:
                 sent = -1
             if sent > 0:
                 del client.outbuf[:sent]
+                client.last_delivered = time.monotonic()
         if sent < 0:
             self._drop(client, None)
 
@@ -250,11 +372,23 @@ class IGTLServer:
         now = time.monotonic()
         for client in list(self._clients.values()):
             dec = client.decoder
-            if (not client.closing and dec.pending
-                    and now - dec.last_progress > self.body_timeout_s):
-                self._call("on_error", client, ProtocolError(
-                    f"no data for {self.body_timeout_s:g} s in the middle of a message "
-                    f"({dec.pending_description}); closing the connection", fatal=True))
+            problem = None
+            if client.closing:
+                pass
+            elif dec.pending and now - dec.last_progress > self.body_timeout_s:
+                problem = (f"no data for {self.body_timeout_s:g} s in the middle of a message "
+                           f"({dec.pending_description}); closing the connection")
+            elif dec.pending and now - client.message_started > self.body_timeout_s:
+                problem = (f"message not complete {self.body_timeout_s:g} s after its first "
+                           f"byte ({dec.pending_description}; igtl.body_timeout_s); closing "
+                           "the connection")
+            elif (not dec.pending and now - max(client.last_message, client.last_delivered)
+                  > self.idle_timeout_s):
+                problem = (f"no message for {self.idle_timeout_s:g} s (igtl.idle_timeout_s); "
+                           "closing the idle connection")
+            if problem is not None:
+                log.info("igtl: %s: %s", client.name, problem)
+                self._call("on_error", client, ProtocolError(problem, fatal=True))
                 client.closing = True
             if client.outbuf:
                 self._flush(client)  # optimistic: most sends complete without waiting

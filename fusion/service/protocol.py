@@ -264,12 +264,17 @@ def parse_transform(message: RawMessage) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ImageContent:
-    """A 2D frame: pixels (rows, columns) as float32, spacing (x = columns, y = rows) in mm."""
+    """A 2D frame: pixels (rows, columns) as float32, spacing (x = columns, y = rows) in mm.
+
+    ``raw_pixels`` are the same pixels in the message's own scalar type (native
+    byte order), what the service echoes back.
+    """
 
     pixels: np.ndarray
     spacing: tuple[float, float]
     ijk_to_world: np.ndarray
     scalar_type: str
+    raw_pixels: np.ndarray | None = None
 
 
 def parse_image(message: RawMessage) -> ImageContent:
@@ -311,7 +316,9 @@ def parse_image(message: RawMessage) -> ImageContent:
         raise MessageError(f"{what}: pixel spacing ({sx:g}, {sy:g}) mm must be positive")
     if abs(float(t @ s)) / (sx * sy) > 1e-3:
         raise MessageError(f"{what}: row and column directions are not perpendicular")
-    pixels = np.frombuffer(data, dtype=dtype).reshape(size[1], size[0]).astype(np.float32)
+    raw = np.frombuffer(data, dtype=dtype).reshape(size[1], size[0]).astype(
+        dtype.newbyteorder("="))
+    pixels = raw.astype(np.float32)
     if not np.all(np.isfinite(pixels)):
         raise MessageError(f"{what}: pixels contain NaN or infinite values")
     ijk = np.eye(4)
@@ -319,7 +326,7 @@ def parse_image(message: RawMessage) -> ImageContent:
     ijk[:3, 2] = n if np.linalg.norm(n) > 0 else np.cross(t, s) / math.sqrt(sx * sy)
     # The message carries the centre of the image; move it back to pixel (0, 0).
     ijk[:3, 3] = c - t * (size[0] - 1) / 2.0 - s * (size[1] - 1) / 2.0
-    return ImageContent(pixels, (sx, sy), ijk, dtype.name)
+    return ImageContent(pixels, (sx, sy), ijk, dtype.name, raw)
 
 
 def parse_string(message: RawMessage) -> str:
@@ -377,12 +384,26 @@ def pack_json_string(device_name: str, doc: dict, timestamp: float | None = None
                        timestamp)
 
 
-def pack_image(device_name: str, pixels, ijk_to_world, timestamp: float | None = None) -> bytes:
-    """A single-slice IMAGE; ``pixels`` (rows, columns) and its 4×4 IJK→world (spacing in it)."""
-    arr = np.ascontiguousarray(pixels)
+def pack_image(device_name: str, pixels, ijk_to_world, timestamp: float | None = None,
+               coordinates: str = "lps") -> bytes:
+    """A single-slice IMAGE; ``pixels`` (rows, columns) and its 4×4 IJK→world (spacing in it).
+
+    The pixels go out in their own scalar type (a uint8 frame stays 1 byte a
+    pixel); ``coordinates`` (``"lps"`` or ``"ras"``) is the world of
+    ``ijk_to_world``, written to the IMAGE header's coordinate field (1 = RAS,
+    2 = LPS) so that the flag says what the matrix is.
+    """
+    arr = np.asarray(pixels)
     if arr.ndim != 2:
         raise ValueError(f"pixels: expected a 2D array, got shape {arr.shape}")
+    dtype = arr.dtype.newbyteorder("=")
+    if not any(dtype == t for t in _SCALAR_TYPES.values()):
+        raise ValueError(f"pixels: scalar type {arr.dtype.name} cannot be sent (OpenIGTLink "
+                         "IMAGE takes int8-32, uint8-32, float32 and float64)")
+    if coordinates not in ("lps", "ras"):
+        raise ValueError(f"coordinates: expected 'lps' or 'ras', got {coordinates!r}")
+    arr = np.ascontiguousarray(arr, dtype=dtype)  # native byte order: pyigtl's types are native
     # pyigtl sizes a 2D array as (1, cols, rows); a (1, rows, cols) array gives (cols, rows, 1).
     message = ImageMessage(arr[None], ijk_to_world_matrix=np.asarray(ijk_to_world),
-                           device_name=device_name[:20])
+                           world_coordinate_system=coordinates, device_name=device_name[:20])
     return _stamp(message, timestamp)

@@ -11,9 +11,19 @@ sends to every client:
 - TRANSFORM ``TargetToPunctureBase`` / ``EntryToPunctureBase``: ``pb_from_ct``
   followed by the translation to the planned point, so their origins are the
   target and entry in the puncture robot's base,
-- IMAGE ``usnavImage``: the registered frame placed in the puncture base,
+- IMAGE ``usnavImage``: the registered frame placed in the puncture base, in
+  the frame's own scalar type, its coordinate field saying the world of its
+  matrix (1 = RAS with ``igtl.coordinates = "ras"``, 2 = LPS),
 - STRING ``usnavStatus``: JSON with the frame's id, similarity, times and the
   dropped-frame count; STRING ``usnavError``: JSON with what was wrong.
+
+A result the pose-consistency check doubts (:mod:`.consistency`: the flange
+pose jumped since the last accepted one, or the similarity is much worse than
+recent good ones) is answered with the STRING ``usnavStatus`` only, its
+``status`` ``"doubtful"`` and its reasons in ``doubts`` (the candidate's
+similarity and ``target_pb`` are there to be looked at): no TRANSFORM and no
+IMAGE is sent for it, so 3D Slicer and the puncture robot keep the last good
+transforms. Over HTTP it is answered 422 with ``status`` ``"doubtful"``.
 
 Output timestamps are the frame's, so a client can tell which frame an
 answer belongs to. With ``igtl.coordinates = "ras"`` (the default) matrices
@@ -25,9 +35,21 @@ them (``igtl.pose_coordinates = "lps"``, the default: a robot driver or PLUS
 sends its own numbers and 3D Slicer forwards them unchanged) or, with
 ``"ras"``, as ``F·M·F``. Names are set in the session's ``outputs`` settings.
 
+Frames can also come from PlusServer (the OpenIGTLink server of a tracked
+ultrasound set-up): with ``plus`` the service connects to it as a client
+(:mod:`.plus_client`: reconnecting, never processing a message twice), its
+frames paired with its own poses; the answers go to the listening clients
+as for any frame.
+
 Incoming STRING messages are commands: ``status`` (answered with the status
 JSON) and ``reset`` (the next registration starts from the session's
-reference pose again).
+reference pose again, the consistency check and the pose buffers forget what
+they had; :meth:`RegistrationService.reset`). With ``igtl.secret`` set, a client's first message
+must be the STRING ``usnavAuth`` carrying it (:mod:`.igtl_server`).
+
+One service per session folder (:class:`~fusion.service.lock.SessionLock`);
+on start, frames a killed predecessor accepted and never answered are marked
+``interrupted`` in the store and counted in the status (``interrupted``).
 """
 
 from __future__ import annotations
@@ -40,7 +62,9 @@ import numpy as np
 from calib.io.transform_files import lps_to_ras
 from calib.transforms import make_transform
 from fusion.service.engine import Engine, Frame, FrameScheduler, Outcome, Pose
-from fusion.service.igtl_server import IGTLServer
+from fusion.service.igtl_server import AUTH_DEVICE, IGTLServer, is_loopback
+from fusion.service.lock import SessionLock
+from fusion.service.plus_client import make_plus_clients
 from fusion.service.protocol import (
     MessageError,
     checksum,
@@ -65,12 +89,16 @@ class RegistrationService:
 
     ``register_fn`` defaults to :class:`fusion.service.registration.SliceRegistration`
     built from the session; host/port arguments override the session settings.
+    ``plus`` lists PlusServers (``"HOST:PORT"``) to take frames and poses from
+    as a client (:mod:`.plus_client`), IMAGE ``plus_image_device`` and
+    TRANSFORM ``plus_pose_device`` (default: the session's ``pairing`` devices).
     """
 
     def __init__(self, session: Session, register_fn: RegisterFn | None = None, *,
                  igtl_host: str | None = None, igtl_port: int | None = None,
                  http_host: str | None = None, http_port: int | None = None,
-                 http: bool | None = None):
+                 http: bool | None = None, plus=(), plus_image_device: str | None = None,
+                 plus_pose_device: str | None = None):
         self.session = session
         st = session.settings
         self.settings = st
@@ -78,19 +106,29 @@ class RegistrationService:
         self._own_names = frozenset(self.outputs.values())
         self.ras = st["igtl"]["coordinates"] == "ras"
         self.pose_ras = st["igtl"]["pose_coordinates"] == "ras"
+        # PlusServer sources (``usnav serve --plus``): clients with connection ids < 0.
+        self.plus = make_plus_clients(self, plus, st, plus_image_device, plus_pose_device)
+        self._plus = {c.id: c for c in self.plus}
         if register_fn is None:
             register_fn = SliceRegistration(session.volume, st["registration"], session.fan,
                                             st["image"]["ignore_zero"])
         self.store = Store(session.store_path, st["store"]["synchronous"])
         self.engine = Engine(session, self.store, register_fn)
         self.scheduler = FrameScheduler(self.engine, self._publish, st["pairing"]["max_dt_s"],
-                                        st["pairing"]["wait_s"])
+                                        st["pairing"]["wait_s"],
+                                        st["pairing"]["across_connections"],
+                                        st["pairing"]["clock_step_s"])
         igtl = st["igtl"]
         self.igtl = IGTLServer(self, host=igtl_host or igtl["host"],
                                port=igtl["port"] if igtl_port is None else igtl_port,
                                max_clients=igtl["max_clients"],
                                max_body_bytes=igtl["max_body_bytes"],
-                               body_timeout_s=igtl["body_timeout_s"])
+                               body_timeout_s=igtl["body_timeout_s"],
+                               idle_timeout_s=igtl["idle_timeout_s"],
+                               max_clients_per_address=igtl["max_clients_per_address"],
+                               allow=igtl["allow"], secret=igtl["secret"])
+        self.lock = SessionLock(session.path)
+        self.interrupted = 0  # frames a killed predecessor accepted and never answered
         self.http = None
         want_http = st["http"]["enabled"] if http is None else http
         if want_http:
@@ -105,11 +143,19 @@ class RegistrationService:
     # ---- lifecycle -------------------------------------------------------------------------
 
     def start(self) -> RegistrationService:
-        self.scheduler.start()
+        """Lock the session folder (ValueError if another service holds it), then serve."""
         try:
+            self.lock.acquire()
+            self.interrupted = self.store.mark_interrupted()
+            if self.interrupted:
+                log.warning("usnav service: %d frame(s) accepted by an earlier run were never "
+                            "answered; marked 'interrupted' in the store", self.interrupted)
+            self.scheduler.start()
             self.igtl.start()
             if self.http is not None:
                 self.http.start()
+            for source in self.plus:
+                source.start()
         except BaseException:
             self.stop()
             raise
@@ -119,11 +165,14 @@ class RegistrationService:
         return self
 
     def stop(self) -> None:
+        for source in self.plus:
+            source.stop()
         if self.http is not None:
             self.http.stop()
         self.igtl.stop()
         self.scheduler.stop()
         self.store.close()
+        self.lock.release()
 
     def __enter__(self) -> RegistrationService:
         return self.start()
@@ -152,10 +201,20 @@ class RegistrationService:
     def on_connect(self, client) -> None:
         log.info("igtl: %s connected", client.name)
 
+    def on_authenticated(self, client, raw) -> None:
+        # The body carries the secret: store neither it nor its checksum.
+        h = raw.header
+        self.store.add_request(self.session.checksum, f"igtl:{client.name}", "STRING",
+                               "accepted", h.device_name, h.timestamp, None,
+                               {"command": "auth"})
+        self.igtl.send(client.id, pack_json_string(self.outputs["status"], {
+            "status": "ok", "command": "auth", "secret_required": bool(self.igtl.secret)}))
+
     def on_message(self, client, raw) -> None:
         h = raw.header
         source = f"igtl:{client.name}"
         pairing = self.settings["pairing"]
+        plus = self._plus.get(client.id)  # a PlusServer source: its own device names
         try:
             if h.message_type in ("IMAGE", "TRANSFORM") and h.device_name in self._own_names:
                 # A client echoing our answers back (e.g. a 3D Slicer connector with the
@@ -163,7 +222,7 @@ class RegistrationService:
                 raise MessageError(f"{h.message_type} {h.device_name!r}: is one of the "
                                    "service's own outputs, not an input")
             if h.message_type == "IMAGE":
-                want = pairing["image_device"]
+                want = pairing["image_device"] if plus is None else plus.image_device
                 if want and h.device_name != want:
                     raise MessageError(f"IMAGE {h.device_name!r}: the session takes frames from "
                                        f"device {want!r}")
@@ -178,9 +237,9 @@ class RegistrationService:
                 self.engine.count("frames")
                 self.scheduler.submit_frame(Frame(rid, content.pixels, content.spacing,
                                                   h.timestamp, raw.checksum, source, client.id,
-                                                  raw.received))
+                                                  raw.received, content.raw_pixels))
             elif h.message_type == "TRANSFORM":
-                want = pairing["pose_device"]
+                want = pairing["pose_device"] if plus is None else plus.pose_device
                 if want and h.device_name != want:
                     raise MessageError(f"TRANSFORM {h.device_name!r}: the session takes the "
                                        f"flange pose from device {want!r}")
@@ -189,7 +248,8 @@ class RegistrationService:
                     self.session.checksum, source, "TRANSFORM", "accepted", h.device_name,
                     h.timestamp, raw.checksum, {"ib_from_if": ib_from_if.tolist()})
                 self.engine.count("poses")
-                self.scheduler.submit_pose(Pose(rid, ib_from_if, h.timestamp, raw.checksum))
+                self.scheduler.submit_pose(Pose(rid, ib_from_if, h.timestamp, raw.checksum,
+                                                client.id, h.device_name))
             elif h.message_type == "STRING":
                 self._command(client, source, raw, parse_string(raw))
             else:
@@ -220,6 +280,15 @@ class RegistrationService:
                 self.outputs["error"], {"status": "error", "error": message, "kind": kind,
                                         "device": device}))
 
+    def reset(self) -> None:
+        """The ``reset`` command: warm start from the session's reference, poses forgotten.
+
+        The consistency check's references go too, and so do the flange poses
+        received so far (a sender whose clock misbehaved starts afresh).
+        """
+        self.engine.reset()
+        self.scheduler.clear_poses()
+
     def _command(self, client, source, raw, text: str) -> None:
         h = raw.header
         command = text.strip().lower()
@@ -229,7 +298,7 @@ class RegistrationService:
         self.store.add_request(self.session.checksum, source, "STRING", "accepted",
                                h.device_name, h.timestamp, raw.checksum, {"command": command})
         if command == "reset":
-            self.engine.reset()
+            self.reset()
             doc = {"status": "ok", "command": "reset"}
         else:
             doc = {"status": "ok", "command": "status", **self._brief_status()}
@@ -240,9 +309,19 @@ class RegistrationService:
     def _messages(self, out: Outcome, frame: Frame) -> bytes:
         o, ts = self.outputs, out.timestamp
         s = self.session
-        if out.status != "ok":
+        if out.status not in ("ok", "doubtful"):
             return pack_json_string(o["error"], {"status": "error", "request_id": out.request_id,
                                                  "timestamp": ts, "error": out.error}, ts)
+        status = pack_json_string(o["status"], {
+            "status": out.status, "request_id": out.request_id, "timestamp": ts,
+            "similarity": out.similarity,
+            "registration_ms": round(1000 * out.registration_s, 1),
+            "latency_ms": round(1000 * out.latency_s, 1),
+            "dropped": self.engine.counters["dropped"],
+            "target_pb": self._point_to_wire(out.target_pb),
+            "coordinates": "RAS" if self.ras else "LPS", "doubts": list(out.doubts)}, ts)
+        if out.status == "doubtful":  # nothing a client could take for a result: no TRANSFORM
+            return status
         parts = [
             pack_transform(o["ct"], self._to_wire(out.pb_from_ct), ts),
             pack_transform(o["target"], self._to_wire(
@@ -256,15 +335,11 @@ class RegistrationService:
             # IJK is not flipped: only the world side of the matrix changes to RAS.
             ijk_to_world = (np.diag([-1.0, -1.0, 1.0, 1.0]) @ pb_from_img if self.ras
                             else pb_from_img)
-            parts.append(pack_image(o["image"], frame.pixels, ijk_to_world, ts))
-        parts.append(pack_json_string(o["status"], {
-            "status": "ok", "request_id": out.request_id, "timestamp": ts,
-            "similarity": out.similarity,
-            "registration_ms": round(1000 * out.registration_s, 1),
-            "latency_ms": round(1000 * out.latency_s, 1),
-            "dropped": self.engine.counters["dropped"],
-            "target_pb": self._point_to_wire(out.target_pb),
-            "coordinates": "RAS" if self.ras else "LPS"}, ts))
+            # The frame as it came (a uint8 frame stays uint8), flagged with the matrix's world.
+            pixels = frame.pixels if frame.raw_pixels is None else frame.raw_pixels
+            parts.append(pack_image(o["image"], pixels, ijk_to_world, ts,
+                                    coordinates="ras" if self.ras else "lps"))
+        parts.append(status)
         return b"".join(parts)
 
     def _point_to_wire(self, p) -> list[float]:
@@ -305,7 +380,18 @@ class RegistrationService:
 
     def _brief_status(self) -> dict:
         stats = self.engine.stats()
-        return {"counters": stats["counters"], "latency_s": stats["latency_s"]}
+        return {"counters": stats["counters"], "latency_s": stats["latency_s"],
+                "interrupted": self.interrupted}
+
+    def exposure_warning(self) -> str | None:
+        """A warning when OpenIGTLink listens beyond loopback with neither secret nor allow."""
+        igtl = self.settings["igtl"]
+        if is_loopback(self.igtl.host) or igtl["secret"] or igtl["allow"]:
+            return None
+        return (f"OpenIGTLink listens on {self.igtl.host or 'every interface'} with neither "
+                "igtl.secret nor igtl.allow set: anyone on the network can send frames and "
+                "poses and receive the registered image; set igtl.allow (3D Slicer) or "
+                f"igtl.secret (scripted clients, STRING {AUTH_DEVICE!r}) in the session settings")
 
     def status(self) -> dict:
         stats = self.engine.stats()
@@ -320,9 +406,13 @@ class RegistrationService:
             "cpu_s": time.process_time(),
             "igtl": {"address": list(self.igtl.address or ()), "clients": self.igtl.clients,
                      "coordinates": self.settings["igtl"]["coordinates"],
+                     "secret_required": bool(self.igtl.secret),
+                     "allow": [str(n) for n in self.igtl.allow],
                      "pose_coordinates": self.settings["igtl"]["pose_coordinates"]},
             "http": None if self.http is None else {"address": list(self.http.address)},
+            "plus": [source.status() for source in self.plus],
             "busy": self.scheduler.busy,
+            "interrupted": self.interrupted,
             **stats,
             "store": {"path": str(self.store.path), **self.store.counts(s.checksum)},
         }

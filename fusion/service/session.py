@@ -44,6 +44,8 @@ import SimpleITK as sitk
 from calib.io import read_markups, read_transforms_json, write_markups, write_transforms_json
 from calib.io.atomic import atomic_path, atomic_write
 from calib.transforms import as_points, check_rigid
+from fusion.service.consistency import DEFAULT_CONSISTENCY, check_consistency_settings
+from fusion.service.igtl_server import parse_networks
 from fusion.service.protocol import DEFAULT_MAX_BODY_BYTES, DEFAULT_PORT
 from fusion.service.registration import search_settings
 
@@ -72,14 +74,29 @@ DEFAULT_SETTINGS: dict = {
     # ignore_zero: leave pixels that are exactly 0 out of the similarity (black outside the fan).
     "image": {"size": None, "spacing": None, "spacing_tolerance": 1e-3, "ignore_zero": False},
     # Pairing an IMAGE with the flange pose TRANSFORM nearest in time.
-    "pairing": {"pose_device": "", "image_device": "", "max_dt_s": 0.05, "wait_s": 0.25},
+    # across_connections: pair a frame with poses of other connections too (default: only of
+    # its own); clock_step_s: a pose this much older than its source's newest resets that
+    # source's poses (its sender's clock stepped back) (fusion.service.pairing).
+    "pairing": {"pose_device": "", "image_device": "", "max_dt_s": 0.05, "wait_s": 0.25,
+                "across_connections": False, "clock_step_s": 1.0},
+    # When a result is "doubtful" instead of "ok" (fusion.service.consistency): the flange
+    # moved more than max_pose_step_mm / _deg since the last accepted pose (per pose_step_s,
+    # in proportion beyond), or the similarity cost is above max_similarity_ratio × the
+    # median of the last similarity_history accepted ones. null turns a rule off.
+    "consistency": dict(DEFAULT_CONSISTENCY),
     # coordinates: of the matrices sent ("ras": 3D Slicer's F·M·F, "lps": usnav's own);
     # pose_coordinates: of the flange poses received ("lps": the robot's own numbers, as a
     # robot driver or PLUS sends them and Slicer forwards them; "ras": F·M·F, as sent back).
+    # body_timeout_s: a message must arrive whole this long after its first byte;
+    # idle_timeout_s: a connection that completes no message and takes no answer for this long
+    # is closed (one only listening to the answers, as Slicer beside --plus, stays);
+    # allow: client IP addresses or CIDR networks (empty: any); secret: when set, a client's
+    # first message must be STRING "usnavAuth" carrying it (3D Slicer cannot: use allow).
     "igtl": {"host": "127.0.0.1", "port": DEFAULT_PORT, "coordinates": "ras",
              "pose_coordinates": "lps",
              "max_body_bytes": DEFAULT_MAX_BODY_BYTES, "max_clients": 16,
-             "body_timeout_s": 5.0, "echo_image": True},
+             "max_clients_per_address": 4, "body_timeout_s": 5.0, "idle_timeout_s": 30.0,
+             "allow": [], "secret": "", "echo_image": True},
     "http": {"enabled": True, "host": "127.0.0.1", "port": 18980,
              "max_request_bytes": 32 * 1024 * 1024},
     "outputs": {"ct": "CTToPunctureBase", "target": "TargetToPunctureBase",
@@ -147,6 +164,11 @@ def check_settings(settings: dict) -> dict:
     _positive(pairing["max_dt_s"], "pairing.max_dt_s")
     if float(pairing["wait_s"]) < 0:
         raise ValueError(f"settings pairing.wait_s: expected >= 0, got {pairing['wait_s']!r}")
+    if not isinstance(pairing["across_connections"], bool):
+        raise ValueError(f"settings pairing.across_connections: expected true or false, got "
+                         f"{pairing['across_connections']!r}")
+    _positive(pairing["clock_step_s"], "pairing.clock_step_s")
+    check_consistency_settings(settings["consistency"])
     igtl = settings["igtl"]
     _port(igtl["port"], "igtl.port")
     for key in ("coordinates", "pose_coordinates"):
@@ -156,6 +178,14 @@ def check_settings(settings: dict) -> dict:
     _positive(igtl["max_body_bytes"], "igtl.max_body_bytes", integer=True)
     _positive(igtl["max_clients"], "igtl.max_clients", integer=True)
     _positive(igtl["body_timeout_s"], "igtl.body_timeout_s")
+    _positive(igtl["idle_timeout_s"], "igtl.idle_timeout_s")
+    _positive(igtl["max_clients_per_address"], "igtl.max_clients_per_address", integer=True)
+    parse_networks(igtl["allow"], "igtl.allow")
+    secret = igtl["secret"]
+    if not isinstance(secret, str) or (secret and len(secret) < 16):
+        got = f"{len(secret)} characters" if isinstance(secret, str) else repr(secret)
+        raise ValueError(f"settings igtl.secret: expected '' (off) or a string of at least 16 "
+                         f"characters, got {got}")  # never echo the secret itself
     http = settings["http"]
     _port(http["port"], "http.port")
     _positive(http["max_request_bytes"], "http.max_request_bytes", integer=True)

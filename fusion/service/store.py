@@ -12,7 +12,10 @@ SQLite in write-ahead-log mode (https://www.sqlite.org/wal.html): readers
 do not block the writer, and a committed transaction survives the process
 being killed. ``synchronous=NORMAL`` (the default here) keeps that guarantee
 for process crashes and may lose the last commits on a power cut;
-``FULL`` syncs every commit to disk as well. Rows are only ever inserted.
+``FULL`` syncs every commit to disk as well. Rows are only ever inserted,
+with one exception: on start (:meth:`Store.mark_interrupted`) a frame left
+``accepted`` with no result, by a service killed before it answered, is
+marked ``interrupted`` so that no request stays "in progress" forever.
 """
 
 from __future__ import annotations
@@ -124,6 +127,21 @@ class Store:
             "similarity": None if similarity is None else float(similarity),
             "registration_s": registration_s, "latency_s": latency_s,
         })
+
+    def mark_interrupted(self, kinds=("IMAGE", "HTTP_IMAGE")) -> int:
+        """Frames ``accepted`` but never answered (no result row) become ``interrupted``.
+
+        Only for a service starting on this store (it holds the session lock, so no
+        other service has frames in flight); returns how many were marked.
+        """
+        kinds = tuple(kinds)
+        marks = ", ".join("?" for _ in kinds)
+        with self._lock:
+            cur = self._db.execute(
+                f"UPDATE requests SET status = 'interrupted' WHERE status = 'accepted' "
+                f"AND kind IN ({marks}) AND NOT EXISTS "
+                "(SELECT 1 FROM results WHERE results.request_id = requests.id)", kinds)
+            return int(cur.rowcount)
 
     def last_ok_result(self, session: str) -> dict | None:
         """The newest successful result of ``session`` (matrices as arrays), or None."""

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import time
 
-from planning.sim.puncture import PunctureSettings, run_puncture_simulation
-from planning.sim.puncture_report import puncture_figure, stage_rows, summary_rows
-
 
 def add_benchmarks(bench) -> None:
     """``usnav bench puncture``."""
@@ -34,6 +31,8 @@ def _bench(args) -> int:
 
     from calib.bench.report import markdown_table, report
     from calib.io.numbers import parse_numbers
+    from planning.sim.puncture import PunctureSettings, run_puncture_simulation
+    from planning.sim.puncture_report import puncture_figure, stage_rows, summary_rows
 
     options: dict = {"seed": args.seed, "preset": args.preset}
     if args.quick:

@@ -3,7 +3,7 @@
 Each layer keeps its commands in ``<layer>/cli/`` and registers them in its
 ``<layer>/cli/__init__.py`` (``add_commands``, ``add_benchmarks``); this
 module assembles them with planning's own (``plan``, ``demo``, ``bench
-puncture``), so the import direction stays calib ← fusion ← planning.
+puncture``, ``bench plan``), so the import direction stays calib ← fusion ← planning.
 """
 
 from __future__ import annotations
@@ -11,19 +11,34 @@ from __future__ import annotations
 import argparse
 import re
 import sys
-from importlib.metadata import PackageNotFoundError, version
 
-from calib import cli as calib_cli
-from fusion import cli as fusion_cli
-from planning.bench import puncture as puncture_bench
-from planning.cli import demo, plan
+# The layers' commands are imported in build_parser, so that ``usnav --version`` needs none of
+# them; every command and benchmark module keeps its top level light (argparse, the standard
+# library, calib.choices / fusion.choices) and imports numpy, torch, SimpleITK, OpenCV and the
+# library when it runs: ``usnav --help`` starts in a few tenths of a second
+# (tests/planning/cli/test_startup.py).
 
 
 def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version  # ~50 ms: only when asked
+
     try:
         return version("usnav")
     except PackageNotFoundError:  # running from a source tree without install
         return "0+unknown"
+
+
+class _VersionAction(argparse.Action):
+    """argparse's ``action="version"``, with the version looked up only when asked."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS,
+                 help="show program's version number and exit"):
+        super().__init__(option_strings, dest=dest, default=argparse.SUPPRESS, nargs=0,
+                         help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"usnav {_version()}")
+        parser.exit()
 
 
 class _Parser(argparse.ArgumentParser):
@@ -46,12 +61,16 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from calib import cli as calib_cli
+    from fusion import cli as fusion_cli
+    from planning.cli import demo, plan
+
     parser = _Parser(
         prog="usnav",
         description="Ultrasound-guided robotic needle insertion: calibration, US/CT fusion, "
         "needle planning and femur reconstruction.",
     )
-    parser.add_argument("--version", action="version", version=f"usnav {_version()}")
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     calib_cli.add_commands(sub)
@@ -63,6 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_benchmarks(sub: argparse._SubParsersAction) -> None:
+    from calib import cli as calib_cli
+    from fusion import cli as fusion_cli
+    from planning.bench import plan as plan_bench
+    from planning.bench import puncture as puncture_bench
+
     bench = sub.add_parser("bench", help="accuracy and speed benchmarks (table + JSON)",
                            description="Run a benchmark: it prints a markdown table with the "
                            "reference measured in the same run and writes JSON.")
@@ -71,12 +95,20 @@ def _add_benchmarks(sub: argparse._SubParsersAction) -> None:
     calib_cli.add_benchmarks(names)
     fusion_cli.add_benchmarks(names)
     puncture_bench.add_benchmarks(names)
+    plan_bench.add_benchmarks(names)
 
 
 def main(argv: list[str] | None = None) -> int:
+    if (sys.argv[1:] if argv is None else list(argv)) == ["--version"]:
+        print(f"usnav {_version()}")  # as the parser's --version, without building the parser
+        sys.exit(0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.command == "bench":  # every benchmark's --out follows calib.bench.report's rule
+            from calib.bench.report import check_report_out
+
+            check_report_out(getattr(args, "out", None))
         return int(args.func(args) or 0)
     except (ValueError, OSError) as exc:
         # Bad input: one line naming the input and the problem, never a traceback.

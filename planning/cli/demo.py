@@ -21,14 +21,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-import SimpleITK as sitk
-from scipy.spatial.transform import Rotation
+if TYPE_CHECKING:  # the stages import what they use: usnav builds its parser without them
+    import numpy as np
 
-from calib import transforms as tf
-from calib.frames import FrameGraph
-from calib.registration import expected_fre, expected_tre, paired_point_registration
+    from calib.frames import FrameGraph
 
 SEED = 3
 
@@ -44,12 +42,21 @@ class StageResult:
 
 
 def _random_rigid(rng: np.random.Generator, spread_mm: float = 200.0) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    from calib import transforms as tf
+
     return tf.make_transform(Rotation.random(random_state=rng).as_matrix(),
                              rng.uniform(-spread_mm, spread_mm, 3))
 
 
 def stage_transform_chain(rng: np.random.Generator) -> StageResult:
     """Seed 003 eq. 8: a CT target mapped into the puncture robot base through the frame graph."""
+    import numpy as np
+
+    from calib import transforms as tf
+    from calib.frames import FrameGraph
+
     names = ["pb_from_ib", "ib_from_if", "if_from_us2d", "us2d_from_us3d", "us3d_from_ct"]
     truth = {n: _random_rigid(rng) for n in names}
     graph = FrameGraph()
@@ -69,6 +76,11 @@ def stage_transform_chain(rng: np.random.Generator) -> StageResult:
 
 def stage_paired_points(rng: np.random.Generator) -> StageResult:
     """Paired-point SVD registration with localisation noise, against Fitzpatrick's prediction."""
+    import numpy as np
+
+    from calib import transforms as tf
+    from calib.registration import expected_fre, expected_tre, paired_point_registration
+
     truth = _random_rigid(rng)
     fiducials = rng.uniform(-60, 60, (6, 3))
     sigma = 0.3
@@ -97,6 +109,8 @@ def stage_paired_points(rng: np.random.Generator) -> StageResult:
 
 def stage_plus_sequence(rng: np.random.Generator) -> StageResult | None:
     """PLUS sequence file round trip on the real fCal recording, when it is present."""
+    import numpy as np
+
     path = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "plus-fcal-1.2" \
         / "fCal_Test_Validation_3NWires.igs.mha"
     if not path.is_file():
@@ -117,6 +131,8 @@ def stage_plus_sequence(rng: np.random.Generator) -> StageResult | None:
 
 def stage_pivot(rng: np.random.Generator) -> StageResult:
     """Needle-tip pivot calibration, robust variant, on a simulated stylus with slipped poses."""
+    import numpy as np
+
     from calib.pivot import pivot_robust
     from calib.sim.tracking import simulate_pivot
 
@@ -133,6 +149,10 @@ def stage_pivot(rng: np.random.Generator) -> StageResult:
 
 def stage_needle_pose(rng: np.random.Generator) -> StageResult:
     """Seed 003 eq. 8-11: the planned path through the chain reaches the target."""
+    import numpy as np
+
+    from calib import transforms as tf
+    from calib.frames import FrameGraph
     from planning.needle_pose import map_plan
 
     names = ["pb_from_ib", "ib_from_if", "if_from_us2d", "us2d_from_us3d", "us3d_from_ct"]
@@ -166,6 +186,11 @@ def _timed(fn, *args):
 
 def chain_stages(sim, out: Path | None = None) -> list[StageResult]:
     """The seed 003 stages, read off one puncture simulation (and its files, with ``out``)."""
+    import numpy as np
+    import SimpleITK as sitk
+
+    from calib import transforms as tf
+    from calib.frames import FrameGraph
     from planning.needle_pose import flange_from_needle_pose, map_plan, ur_pose, urscript_movel
     from planning.path_safety import UnsafePathError, index_to_physical
     from planning.plan import make_plan
@@ -277,6 +302,9 @@ def chain_stages(sim, out: Path | None = None) -> list[StageResult]:
 
 def _write_outputs(out: Path, sim, plan, masks, frame, chain: FrameGraph) -> None:
     """Volumes, transforms, plan, markups and figures for Slicer and the other commands."""
+    import numpy as np
+    import SimpleITK as sitk
+
     from calib.io.atomic import atomic_path, atomic_write
     from calib.io.json_text import jsonable
     from calib.io.markups import write_markups
@@ -324,6 +352,8 @@ def _write_outputs(out: Path, sim, plan, masks, frame, chain: FrameGraph) -> Non
 def run_demo(seed: int = SEED, out=None, size: str = "paper", progress: bool = True
              ) -> list[StageResult]:
     """Every stage, in order; with ``out`` the files go there (see the module docstring)."""
+    import numpy as np
+
     from planning.sim.puncture import PunctureSettings, run_puncture_simulation
 
     rng = np.random.default_rng(seed)
@@ -371,11 +401,9 @@ def add_demo_command(sub: argparse._SubParsersAction) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from pathlib import Path
+    from calib.io.atomic import check_output
 
-    out = Path(args.out) if args.out else None
-    if out is not None and out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} exists and is not a folder")
+    out = check_output(args.out, "--out", folder=True) if args.out else None
     results = run_demo(seed=args.seed, out=out, size=args.size)
     print(format_results(results))
     if out is not None:

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
 from calib.io.numbers import parse_numbers
 
 
@@ -36,13 +34,20 @@ def add_plan_command(sub: argparse._SubParsersAction) -> None:
 def _plan(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    import numpy as np
+
     from calib.frames import FrameGraph
+    from calib.io.atomic import check_output
     from calib.io.markups import write_markups
     from calib.io.transform_files import read_transforms_json
     from planning import plan as planning
 
     if args.markups and (args.entry or args.target):
         raise ValueError("--markups: give either --markups or --entry/--target, not both")
+    for flag, path in (("--out", args.out), ("--markups-out", args.markups_out),
+                       ("--figure", args.figure)):
+        if path:
+            check_output(path, flag)  # fail now, not after reading the CT and planning
     if args.markups:
         entry, target = planning.plan_from_markups(args.markups)
     elif args.entry and args.target:
@@ -65,8 +70,9 @@ def _plan(args: argparse.Namespace) -> int:
     doc = planning.plan_to_dict(plan)
     print(f"depth {doc['depth_mm']:.1f} mm", end="")
     for name, value in doc["clearance_mm"].items():
-        print(f"; clearance to {name} {value:.1f} mm", end="")
-    print()
+        at_least = "≥ " if name in doc["clearance_at_least"] else ""
+        print(f"; clearance to {name} {at_least}{value:.1f} mm", end="")
+    print(f"\nneedle axis (CT, LPS) {np.round(doc['needle_axis'], 4).tolist()}")
     if "robot" in doc and "urscript" in doc["robot"]:
         print(doc["robot"]["urscript"])
     if args.out:

@@ -48,6 +48,7 @@ import SimpleITK as sitk
 
 from calib import transforms as tf
 from calib.frames import FrameGraph
+from calib.progress import heartbeat
 from fusion.breathing import breathing_displacement, breathing_fraction
 from planning.needle_pose import flange_from_needle_pose, map_plan
 
@@ -388,13 +389,16 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
     t0 = time.perf_counter()
     _say(progress, f"digital abdomen seed {settings.seed} ({settings.size}): CT and 3D US at "
          "t = 0, a second acquisition for the 2D frames")
-    ref = make_abdomen_case(settings.seed, 0.0, settings.size)
-    src = make_abdomen_case(settings.seed, BREATHING_PERIOD_S, settings.size)  # new speckle
+    with heartbeat("[puncture] digital abdomen", enabled=progress):
+        ref = make_abdomen_case(settings.seed, 0.0, settings.size)
+        src = make_abdomen_case(settings.seed, BREATHING_PERIOD_S, settings.size)  # new speckle
     seconds["phantom"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     _say(progress, "3D US–CT: vessel segmentation, surface points, rigid CPD (no initial guess)")
-    vessels = register_vessels(ref.ct, ref.us3d, points=settings.cpd_points, seed=settings.seed)
+    with heartbeat("[puncture] 3D US–CT", enabled=progress):
+        vessels = register_vessels(ref.ct, ref.us3d, points=settings.cpd_points,
+                                   seed=settings.seed)
     tre = landmark_tre(vessels.us3d_from_ct, ref.landmarks_ct, ref.landmarks_us3d)
     cpd = {"landmark_tre_mean_mm": float(tre.mean()), "landmark_tre_max_mm": float(tre.max()),
            "iterations": vessels.cpd.iterations, "seconds": vessels.seconds}
@@ -404,9 +408,11 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
     _say(progress, f"planning {settings.paths} paths on the CT (margin {settings.margin_mm:g} mm)")
     from planning.path_safety import structure_from_mask
 
-    masks, body = planning_masks(ref)
-    structures = [structure_from_mask(m, name) for name, m in masks]
-    paths = plan_paths(ref, settings.paths, settings.margin_mm, settings.seed, structures, body)
+    with heartbeat("[puncture] planning", enabled=progress):
+        masks, body = planning_masks(ref)
+        structures = [structure_from_mask(m, name) for name, m in masks]
+        paths = plan_paths(ref, settings.paths, settings.margin_mm, settings.seed, structures,
+                           body)
     seconds["planning"] = time.perf_counter() - t0
 
     # Frames of the setup: the 2D image is the central plane of the volume probe.
@@ -415,7 +421,8 @@ def run_puncture_simulation(settings: PunctureSettings = PunctureSettings(),
     ib_from_if = IB_FROM_US3D @ tf.invert(if_from_us3d)
     us3d_from_ct = ref.us3d_from_ct
     search = replace(PRESETS[settings.preset], volume_axes=tuple(settings.volume_axes))
-    pyramid = prepare_volume(ref.us3d, search)
+    with heartbeat("[puncture] 3D US pyramid", enabled=progress):
+        pyramid = prepare_volume(ref.us3d, search)
     source = slicing.volume_level(src.us3d)
     fan = image_fan(shape, spacing)
 

@@ -18,6 +18,7 @@ from calib.io import (
     write_sequence,
     write_transforms_json,
 )
+from fusion.choices import FEMUR_SIZES as SIZES  # paper, small, tiny: what each size is
 from fusion.phantoms.femur.anatomy import FemurAnatomy, _make_anatomy, femur_surface_mesh
 from fusion.phantoms.femur.render import (
     DISPLAY_GAIN,
@@ -36,12 +37,6 @@ from fusion.phantoms.femur.robot import (
 )
 
 SLICE_SPACING_MM = 0.6061  # seed 002 §IV: 297 images over 18 cm
-SIZES = {
-    # slices, frame size (cols, rows), pixel spacing (mm): the same field of view at each size
-    "paper": {"n_slices": 297, "image_size": (720, 576), "pixel_mm": 0.07},
-    "small": {"n_slices": 60, "image_size": (180, 144), "pixel_mm": 0.28},
-    "tiny": {"n_slices": 24, "image_size": (120, 96), "pixel_mm": 0.42},
-}
 VISIBLE_ANGLE_DEG = 60.0
 
 

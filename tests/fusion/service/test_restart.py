@@ -40,7 +40,8 @@ class _Served:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "planning.cli", "serve", "--session", str(session),
              "--host", "127.0.0.1", "--port", "0", "--no-http"],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            encoding="utf-8")
         line: list[str] = []
         reader = threading.Thread(target=lambda: line.append(self.proc.stdout.readline()),
                                   daemon=True)

@@ -132,8 +132,10 @@ def test_engine_chain_warm_start_and_resume(tmp_path, rng):
     store = Store(s.store_path)
     engine = Engine(s, store, reg)
     pixels = np.zeros((30, 40), np.float32)
-    poses = [tf.transform_from_euler(np.r_[rng.uniform(-1, 1, 3), rng.uniform(-200, 200, 3)])
-             for _ in range(2)]
+    first = tf.transform_from_euler(np.r_[rng.uniform(-1, 1, 3), rng.uniform(-200, 200, 3)])
+    # The probe moves 8 mm and 4° in the second between the frames: a plausible motion (a
+    # jump of hundreds of mm would be answered "doubtful", see test_pairing.py).
+    poses = [first, first @ tf.transform_from_euler([0.05, -0.03, 0.04, 5.0, -3.0, 5.5])]
     outs = []
     for k, ib_from_if in enumerate(poses):
         frame = Frame(10 + k, pixels, (0.5, 0.5), float(k), "sha", "test")

@@ -48,6 +48,7 @@ def test_paired_point_stage_would_catch_a_broken_registration(monkeypatch):
         res = np.linalg.norm(moving + t - fixed, axis=1)
         return PointRegistration(m, float(np.sqrt(np.mean(res**2))), res)
 
-    monkeypatch.setattr(demo, "paired_point_registration", translation_only)
+    # the stage imports it when it runs (usnav builds its parser without calib.registration)
+    monkeypatch.setattr("calib.registration.paired_point_registration", translation_only)
     result = demo.stage_paired_points(np.random.default_rng(0))
     assert not result.ok

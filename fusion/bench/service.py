@@ -22,13 +22,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import tempfile
 import time
 import urllib.request
 from pathlib import Path
 
-from fusion.bench.service_process import start_service
+from fusion.bench.service_process import start_service, stop_service
 
 __all__ = ["add_benchmarks", "run_service_benchmark"]
 
@@ -188,11 +187,7 @@ def run_service_benchmark(quick: bool = True, rate_hz: float = 10.0, seconds: fl
             time.sleep(0.2)  # the last answer's bytes
             client.close()
         finally:
-            proc.terminate()
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_service(proc)
 
     ct_at, target_at = {}, {}
     for t_recv, msg in client.received:

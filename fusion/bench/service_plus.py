@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
-import subprocess
 import tempfile
 import time
 import urllib.request
@@ -31,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.bench.service_process import start_service
+from fusion.bench.service_process import start_service, stop_service
 
 __all__ = ["run_plus_benchmark"]
 
@@ -103,11 +102,7 @@ def run_plus_benchmark(quick: bool = False, rate_hz: float = 10.0, seconds: floa
             time.sleep(0.3)  # the last answer's bytes
             slicer.close()
         finally:
-            proc.terminate()
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_service(proc)
             replay.stop()
         db = sqlite3.connect(f"file:{case.session / 'store.sqlite'}?mode=ro", uri=True)
         try:

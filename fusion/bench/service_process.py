@@ -9,7 +9,7 @@ import sys
 import threading
 from pathlib import Path
 
-__all__ = ["start_service"]
+__all__ = ["start_service", "stop_service"]
 
 
 def start_service(session: Path, timeout: float = 180.0, extra: tuple[str, ...] = ()):
@@ -35,3 +35,12 @@ def start_service(session: Path, timeout: float = 180.0, extra: tuple[str, ...] 
         raise RuntimeError(f"service did not start: {err}")
     doc = json.loads(line)
     return proc, doc
+
+
+def stop_service(proc: subprocess.Popen, timeout: float = 30.0) -> None:
+    """SIGTERM (the service shuts down cleanly), then SIGKILL if it has not ended in ``timeout``."""
+    proc.terminate()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()

@@ -277,10 +277,11 @@ def test_a_listen_only_client_keeps_getting_answers_past_the_idle_timeout(tmp_pa
     try:
         assert replay.wait_done(timeout=20)
         _settle(svc, len(frames))
-        time.sleep(0.2)
+        registered = svc.engine.counters["registered"]
+        # the last answers may still be on their way on a loaded machine
+        got = slicer.wait_count(_is("TRANSFORM", "CTToPunctureBase"), registered, timeout=10)
         assert not slicer.closed_by_peer
-        answers = [m for _, m in slicer.received if _is("TRANSFORM", "CTToPunctureBase")(m)]
-        assert len(answers) == svc.engine.counters["registered"] >= 15
+        assert got == registered >= 15
     finally:
         slicer.close()
         replay.stop()

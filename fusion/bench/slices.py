@@ -98,7 +98,8 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
     """
     import numpy as np
 
-    from fusion import mrf, slicing
+    from fusion import mrf
+    from fusion.mrf.pyramid import build_pyramid
     from fusion.phantoms.slice_pairs import make_slice_pairs
     from fusion.slice_io import SUCCESS
 
@@ -128,9 +129,8 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
         for p in presets:
             by_axes.setdefault(mrf.PRESETS[p].volume_axes, set()).update(
                 lv.factor for lv in mrf.PRESETS[p].levels)
-        built = {axes: slicing.volume_pyramid(made[0].us3d,
-                                              tuple(sorted(f | {1}, reverse=True)), device,
-                                              axes=axes) for axes, f in by_axes.items()}
+        built = {axes: build_pyramid(made[0].us3d, tuple(sorted(f | {1}, reverse=True)),
+                                     device, axes=axes) for axes, f in by_axes.items()}
         pyramids = {p: built[mrf.PRESETS[p].volume_axes] for p in presets}
         pyramid_seconds += time.perf_counter() - t0
         full = next(lv for lv in pyramids[presets[0]] if lv.factor == 1)

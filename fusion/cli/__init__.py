@@ -12,12 +12,13 @@ from __future__ import annotations
 import argparse
 
 from fusion.bench import cpd as cpd_bench
+from fusion.bench import prepare as prepare_bench
 from fusion.bench import reconstruction as reconstruction_bench
 from fusion.bench import service as service_bench
 from fusion.bench import slices as slice_bench
 from fusion.cli import phantoms, reconstruct, service, slices, vessels
 
-BENCHMARKS = (service_bench, reconstruction_bench, cpd_bench, slice_bench)
+BENCHMARKS = (service_bench, reconstruction_bench, cpd_bench, slice_bench, prepare_bench)
 
 
 def _group(sub, name: str, help_text: str, adders) -> None:

@@ -62,6 +62,8 @@ def _euler_start(path: str) -> np.ndarray:
 
 
 def _register_slice(args: argparse.Namespace) -> int:
+    import sys
+
     import numpy as np
     import torch
 
@@ -96,18 +98,25 @@ def _register_slice(args: argparse.Namespace) -> int:
     from calib.progress import heartbeat
 
     with heartbeat("register slice"):  # the pyramid and the search: a line every 5 s
-        result = mrf.register_slice(volume, pixels, sp, init, preset=args.preset,
+        if args.no_cache:
+            levels, how = mrf.prepare_volume(volume, args.preset, args.device), "off"
+        else:
+            from fusion.mrf.cache import cached_pyramid
+
+            levels, how = cached_pyramid(volume, args.us3d, args.preset, args.device,
+                                         warn=lambda text: print(text, file=sys.stderr))
+        result = mrf.register_slice(levels, pixels, sp, init, preset=args.preset,
                                     similarity=args.similarity, mask=fan,
                                     max_motion=max_motion, seed=args.seed, device=args.device)
     doc = result.to_dict()
     doc = {"transforms": {"us2d_from_us3d": {"matrix": result.us2d_from_us3d.tolist(),
                                              "units": "mm"}},
            **doc, "us3d": str(args.us3d), "us2d": str(args.us2d), "frame": args.frame,
-           "pixel_spacing": list(sp)}
+           "pixel_spacing": list(sp), "pyramid_cache": how}
     text = dumps(jsonable(doc)) + "\n"
     if args.overlay:
         mask = np.ones(pixels.shape, bool) if fan is None else fan
-        level = slicing.volume_level(volume, args.device)
+        level = next(lv for lv in levels if lv.key == (1, 0.0))
         before, _ = slicing.cut_slice(level, result.params_init, pixels.shape, sp)
         after, _ = slicing.cut_slice(level, result.params, pixels.shape, sp)
         overlay_figure(args.overlay, np.asarray(pixels, float), mask, before, after)
@@ -178,6 +187,10 @@ def add_register_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--seed", type=int, default=0, help="seed of the pixel subsets (0)")
     s.add_argument("--device", default="auto", help="auto (cuda if available), cpu or cuda")
     s.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    s.add_argument("--no-cache", action="store_true",
+                   help="build the volume's pyramid afresh and write no cache file (default: "
+                   "reuse or write <us3d>.usnav-pyramid-<key>.npz beside the volume, the key "
+                   "a hash of its pixels, geometry and the preset's pyramid)")
     s.add_argument("--out", help="result JSON (default: print it)")
     s.add_argument("--overlay", help="PNG: the 2D image beside the initial and registered slice")
     s.set_defaults(func=_register_slice)

@@ -91,7 +91,12 @@ from fusion.mrf.levels import (
     search_from_params,
     slice_plan,
 )
-from fusion.mrf.registration import SliceRegistrationResult, prepare_volume, register_slice
+from fusion.mrf.registration import (
+    SliceRegistrationResult,
+    prepare_volume,
+    pyramid_factors,
+    register_slice,
+)
 from fusion.mrf.settings import (
     DEFAULT_MAX_MOTION,
     PRESETS,
@@ -121,6 +126,7 @@ __all__ = [
     "mrf_level",
     "refine_level",
     "prepare_volume",
+    "pyramid_factors",
     "register_slice",
     "with_levels",
 ]

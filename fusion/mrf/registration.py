@@ -21,20 +21,27 @@ import SimpleITK as sitk
 from calib import transforms as tf
 from fusion import slicing
 from fusion.mrf.levels import _Problem, global_level, mrf_level, refine_level, search_frame
+from fusion.mrf.pyramid import build_pyramid
 from fusion.mrf.settings import DEFAULT_MAX_MOTION, SIMILARITIES, resolve_settings
 
-__all__ = ["SliceRegistrationResult", "prepare_volume", "register_slice"]
+__all__ = ["SliceRegistrationResult", "prepare_volume", "pyramid_factors", "register_slice"]
 
 
 def prepare_volume(volume: sitk.Image, preset="fast", device="auto") -> list:
     """The 3D US pyramid ``preset`` searches on (its factors and 1, its ``volume_axes``).
 
     Build it once per volume and pass it to :func:`register_slice` for every image.
+    The levels are :func:`fusion.slicing.volume_pyramid`'s, computed in one
+    strided pass per axis (:func:`fusion.mrf.pyramid.build_pyramid`).
     """
     settings = resolve_settings(preset)
-    factors = sorted({lv.factor for lv in settings.levels} | {1}, reverse=True)
-    return slicing.volume_pyramid(slicing.check_volume(volume), tuple(factors), device,
-                                  axes=settings.volume_axes)
+    return build_pyramid(volume, pyramid_factors(settings), device, axes=settings.volume_axes)
+
+
+def pyramid_factors(preset="fast") -> tuple[int, ...]:
+    """The volume pyramid's reduction factors a preset searches on, coarse to fine, with 1."""
+    settings = resolve_settings(preset)
+    return tuple(sorted({lv.factor for lv in settings.levels} | {1}, reverse=True))
 
 
 @dataclass

@@ -64,6 +64,13 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
                    help="breath holds (s, comma-separated) of the pipeline rows; empty: skip "
                    "them (0,0.5,1,1.5,2)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    p.add_argument("--protocol", choices=("paper", "partial"), default="paper",
+                   help="paper: the rows above; partial: issue 16's partial-overlap vessel "
+                   "pairs (two tree generators x 30/50/70 %% overlap, ours and pycpd) (paper)")
+    p.add_argument("--cases", type=int, help="partial protocol: cases per row (20; --quick 3)")
+    p.add_argument("--peer-cases", type=int,
+                   help="partial protocol: pycpd on the first N cases of each row only (all; "
+                   "--quick 1)")
     p.add_argument("--out", help="JSON file or folder for the results")
     p.set_defaults(func=_run)
 
@@ -72,6 +79,21 @@ def _run(args: argparse.Namespace) -> int:
     from calib.bench.report import report
     from calib.io.numbers import parse_numbers
 
+    if args.protocol == "partial":
+        from calib.bench.report import check_report_out
+        from fusion.bench.cpd_partial import run_partial_benchmark
+
+        check_report_out(args.out)
+        cases = args.cases if args.cases is not None else (3 if args.quick else 20)
+        if cases < 1:
+            raise ValueError(f"--cases: expected a positive integer, got {cases}")
+        peers = args.peer_cases if args.peer_cases is not None else (1 if args.quick else None)
+        if peers is not None and peers < 0:
+            raise ValueError(f"--peer-cases: expected a non-negative integer, got {peers}")
+        rows, settings = run_partial_benchmark(cases=cases, seed=args.seed, threads=args.threads,
+                                               peer_cases=peers)
+        report("cpd-partial", rows, args.out, settings)
+        return 0
     holds = tuple(parse_numbers(args.breath_holds, "--breath-holds").tolist())
     rows, settings = run_cpd_benchmark(quick=args.quick, points=args.points, large=args.large,
                                        seed=args.seed, breath_hold_s=args.breath_hold,

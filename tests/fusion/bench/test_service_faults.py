@@ -1,4 +1,10 @@
-"""The fault suite's short form: each attack of issue 19 ends as it must (--faults)."""
+"""The fault suite's short form: each attack the service met ends as it must (--faults).
+
+The three floors (fuzz, kill -9, concurrency) are measured by the full
+``usnav bench service --faults``; here, where their subjects have tests of
+their own (tests/fusion/service/test_igtl.py, test_restart.py,
+test_scheduler.py), the short form runs one case per defect.
+"""
 
 import json
 
@@ -8,7 +14,7 @@ from fusion.bench import cli_faults, service_defects
 from fusion.bench.service_faults import FLOORS, fatal_messages, malformed_messages, run_fault_suite
 from planning.cli import main
 
-CASES = [*FLOORS, *service_defects.CASES, *cli_faults.CASES]
+CASES = [*service_defects.CASES, *cli_faults.CASES]
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +28,7 @@ def test_every_case_of_the_short_suite_ends_correctly(suite):
     assert not failed, failed
     assert settings["passed"] == settings["cases"] == len(CASES)
     names = {r["case"] for r in rows}
-    assert {"fuzz", "kill -9", "concurrency", "idle connections", "clock step", "wrong pose",
+    assert {"idle connections", "clock step", "wrong pose",
             "upload reads a server file", "output on a FIFO", "two servers",
             "decompression bomb", "deep JSON", "messages name the input", "large frames",
             "mirrored or RGB image"} <= names
@@ -55,9 +61,13 @@ def test_command_writes_the_table_and_json(tmp_path, monkeypatch, capsys):
 
     real = faults.run_fault_suite
     monkeypatch.setattr(faults, "run_fault_suite",
-                        lambda cases, quick: real([faults.fuzz], quick=True))
+                        lambda cases, quick: real([service_defects.deep_json_pose], quick=True))
     assert main(["bench", "service", "--faults", "--quick", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "| fuzz |" in out
+    assert "| deep JSON |" in out
     doc = json.loads((tmp_path / "service-faults.json").read_text())
-    assert doc["rows"][0]["case"] == "fuzz" and doc["rows"][0]["ok"] == "yes"
+    assert doc["rows"][0]["case"] == "deep JSON" and doc["rows"][0]["ok"] == "yes"
+
+
+def test_the_floors_are_part_of_the_full_suite():
+    assert [f.__name__ for f in FLOORS] == ["fuzz", "kill_restart", "concurrency"]

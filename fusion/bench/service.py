@@ -112,7 +112,7 @@ def run_service_benchmark(quick: bool = True, rate_hz: float = 10.0, seconds: fl
     import numpy as np
 
     from calib import transforms as tf
-    from fusion.phantoms.service_case import SMALL_SEARCH, make_service_case
+    from fusion.phantoms.service_case import CONSISTENCY_OFF, SMALL_SEARCH, make_service_case
     from fusion.service.client import RecordingClient
     from fusion.service.protocol import pack_image, pack_transform, parse_string
     from fusion.service.registration import SliceRegistration
@@ -125,13 +125,7 @@ def run_service_benchmark(quick: bool = True, rate_hz: float = 10.0, seconds: fl
         t0 = time.perf_counter()
         case = make_service_case(Path(tmp) / "session", seed=seed, size=size,
                                  poses=4 if quick else 8, n_frames=n_frames, rate_hz=rate_hz,
-                                 settings={"registration": registration,
-                                           # the simulated stream jumps between probe views
-                                           # at every frame, which the consistency check
-                                           # would rightly call doubtful
-                                           "consistency": {"max_pose_step_mm": None,
-                                                           "max_pose_step_deg": None,
-                                                           "max_similarity_ratio": None}})
+                                 settings={"registration": registration, **CONSISTENCY_OFF})
         build_s = time.perf_counter() - t0
         session = load_session(case.session)
         shape = case.frames[0].pixels.shape

@@ -183,8 +183,6 @@ def deep_json_pose(ctx: Context) -> dict:
 
 def mirrored_image(ctx: Context) -> dict:
     """A frame stored mirrored (direction diag(-1, 1)) and an RGB frame, over HTTP."""
-    from calib import transforms as tf
-
     case, svc = _service(ctx)
     try:
         frame = case.frames[0]
@@ -213,7 +211,6 @@ def mirrored_image(ctx: Context) -> dict:
             path = Path(tmp) / "rgb.mha"
             sitk.WriteImage(rgb_image, str(path))
             rgb_code, rgb_doc = _upload(svc, path.read_bytes(), _pose(frame))
-        del tf
     finally:
         svc.stop()
     honoured = code == 200 and err < 2.5
@@ -375,11 +372,6 @@ def exposed_port_warning(ctx: Context) -> dict:
 # ------------------------------------------------------------------ defects 2 and 7
 
 
-def _frames_of_one_view(case, n: int):
-    """The first frame's view over and over: a probe held still, as in a breath hold."""
-    return [case.frames[0]] * n
-
-
 def clock_step(ctx: Context) -> dict:
     """A client's clock steps back 10 s; and two clients whose clocks differ by a day."""
     from fusion.service.client import RecordingClient
@@ -418,7 +410,7 @@ def wrong_pose(ctx: Context) -> dict:
     case, svc = _service(ctx, http=False)
     statuses, errors = [], []
     try:
-        frames = _frames_of_one_view(case, 7)
+        frames = [case.frames[0]] * 7  # one probe view, held still as in a breath hold
         with RecordingClient(*svc.igtl_address) as client:
             for k, frame in enumerate(frames):
                 ts = 300.0 + k / 10.0
@@ -462,4 +454,3 @@ TARGET_AFTER_MM = 2.5
 CASES = [clock_step, wrong_pose, idle_connections, two_servers, large_frames,
          exposed_port_warning, detached_data_file, decompression_bomb, deep_json_pose,
          mirrored_image]
-_UNUSED = (_answer,)

@@ -29,7 +29,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import sqlite3
 import struct
 import tempfile
@@ -40,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fusion.phantoms.service_case import CONSISTENCY_OFF
+
 __all__ = ["FLOOR", "FLOORS", "fatal_messages", "malformed_messages", "run_fault_suite"]
 
 # What the first attack measured (issue 19): the figures to keep.
@@ -47,12 +48,6 @@ FLOOR = {"fuzz_messages": 1285, "fuzz_kinds": 14, "rss_growth_mb": 6.0, "kills":
          "answers_kept": 147, "clients": 5, "concurrency_s": 60.0, "p95_s": 0.39}
 CASE = {"seed": 3, "size": "small", "poses": 3, "n_frames": 6, "rate_hz": 10.0,
         "phantom_plan": False}
-# The simulated stream cycles through three probe views, a 10-28 mm jump of the flange at
-# every frame, which the consistency check rightly calls doubtful; the floors measure
-# transport, memory and durability, so they run with the check off (the wrong-pose case
-# tests it on a stream that holds one view).
-NO_CONSISTENCY = {"consistency": {"max_pose_step_mm": None, "max_pose_step_deg": None,
-                                  "max_similarity_ratio": None}}
 TARGET_TOL_MM = 2.5
 
 
@@ -220,7 +215,7 @@ def fuzz(ctx: Context) -> dict:
     """Malformed messages of 15 kinds at the service process: errors, flat memory, still right."""
     from fusion.service.client import RecordingClient
 
-    case = ctx.case(NO_CONSISTENCY)
+    case = ctx.case(CONSISTENCY_OFF)
     frame = case.frames[0]
     rng = np.random.default_rng(7)
     kinds = malformed_messages(frame, rng)
@@ -272,7 +267,7 @@ def kill_restart(ctx: Context) -> dict:
     from fusion.service.client import RecordingClient
     from fusion.service.store import Store, matrix_from_text
 
-    case = ctx.case(NO_CONSISTENCY)
+    case = ctx.case(CONSISTENCY_OFF)
     kills = 1 if ctx.quick else FLOOR["kills"]
     per_run = 6 if ctx.quick else 50
     answered: dict[int, np.ndarray] = {}
@@ -345,7 +340,7 @@ def concurrency(ctx: Context) -> dict:
     from fusion.service.client import RecordingClient
 
     case = ctx.case({"igtl": {"max_clients_per_address": FLOOR["clients"] + 1},
-                     **NO_CONSISTENCY})
+                     **CONSISTENCY_OFF})
     n_clients = 2 if ctx.quick else FLOOR["clients"]
     seconds = 2.0 if ctx.quick else FLOOR["concurrency_s"]
     svc = RegistrationService(load_session(case.session), igtl_port=0, http=False).start()
@@ -428,9 +423,3 @@ def run_fault_suite(cases, quick: bool = True, only: tuple[str, ...] | None = No
                 "cpus": os.cpu_count(),
                 "passed": sum(r["ok"] == "yes" for r in rows), "cases": len(rows)}
     return rows, settings
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

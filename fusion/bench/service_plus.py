@@ -36,8 +36,6 @@ __all__ = ["run_plus_benchmark"]
 
 POSE = "ProbeToReference"
 IMAGE = "Image_Reference"
-NO_CONSISTENCY = {"max_pose_step_mm": None, "max_pose_step_deg": None,
-                  "max_similarity_ratio": None}
 
 
 def _get_json(url: str, token: str) -> dict:
@@ -53,7 +51,12 @@ def run_plus_benchmark(quick: bool = False, rate_hz: float = 10.0, seconds: floa
     from calib import transforms as tf
     from calib.io.transform_files import lps_to_ras
     from fusion.phantoms.plus_replay import PlusReplayServer, frames_from_case
-    from fusion.phantoms.service_case import CALIBRATIONS, SMALL_SEARCH, make_service_case
+    from fusion.phantoms.service_case import (
+        CALIBRATIONS,
+        CONSISTENCY_OFF,
+        SMALL_SEARCH,
+        make_service_case,
+    )
     from fusion.service.client import RecordingClient
     from fusion.service.protocol import parse_transform
     from fusion.service.session import load_session
@@ -67,7 +70,7 @@ def run_plus_benchmark(quick: bool = False, rate_hz: float = 10.0, seconds: floa
         case = make_service_case(Path(tmp) / "session", seed=seed, size=size,
                                  poses=4 if quick else 8, n_frames=n_frames, rate_hz=rate_hz,
                                  settings={"registration": registration,
-                                           "consistency": NO_CONSISTENCY})
+                                           **CONSISTENCY_OFF})
         build_s = time.perf_counter() - t0
         session = load_session(case.session)
         replay = PlusReplayServer(frames_from_case(case, CALIBRATIONS["if_from_us2d"], POSE),

@@ -53,6 +53,11 @@ CALIBRATIONS = {
 }
 # A small custom search (two levels, 3 labels, a few iterations, a short Levenberg–Marquardt
 # refinement) for tests and quick runs on a busy machine; ``fast`` is the real default.
+# The simulated stream cycles through a few probe views, so the flange jumps 10-28 mm and
+# 5-12 degrees from one frame to the next, which the service's consistency check rightly calls
+# doubtful. Sessions that stream it for transport, memory or latency turn the check off.
+CONSISTENCY_OFF = {"consistency": {"max_pose_step_mm": None, "max_pose_step_deg": None,
+                                   "max_similarity_ratio": None}}
 SMALL_SEARCH = {
     "preset": "small", "labels": 3, "shrink": 0.2, "device": "cpu",
     "levels": [

@@ -24,17 +24,20 @@ from fusion.phantoms.plus_replay import (
     frames_from_case,
     frames_from_sequence,
 )
-from fusion.phantoms.service_case import CALIBRATIONS, SMALL_SEARCH, cached_service_case
+from fusion.phantoms.service_case import (
+    CALIBRATIONS,
+    CONSISTENCY_OFF,
+    SMALL_SEARCH,
+    cached_service_case,
+)
 from fusion.service import RegistrationService, create_session, load_session
 from fusion.service import protocol as p
 from fusion.service.client import RecordingClient
 from fusion.service.plus_client import make_plus_clients, parse_plus_address
 from fusion.service.store import matrix_from_text
 
-NO_CONSISTENCY = {"consistency": {"max_pose_step_mm": None, "max_pose_step_deg": None,
-                                  "max_similarity_ratio": None}}
 CASE = dict(seed=3, size="small", poses=3, n_frames=30, rate_hz=10.0, phantom_plan=False,
-            settings={"registration": SMALL_SEARCH, **NO_CONSISTENCY})
+            settings={"registration": SMALL_SEARCH, **CONSISTENCY_OFF})
 TARGET_TOL_MM = 2.5  # as tests/fusion/service/test_igtl.py: the small search is ~1 mm here
 POSE = "ProbeToReference"
 
@@ -127,7 +130,7 @@ def _tiny_session(folder, size, spacing):
     def rigid():
         return tf.transform_from_euler(np.r_[rng.uniform(-0.5, 0.5, 3), rng.uniform(-9, 9, 3)])
     return create_session(folder, volume, rigid(), rigid(), rigid(), rigid(), [1.0, 2.0, 3.0],
-                          [4.0, -5.0, 60.0], size, spacing, settings=NO_CONSISTENCY)
+                          [4.0, -5.0, 60.0], size, spacing, settings=CONSISTENCY_OFF)
 
 
 def test_each_plus_source_pairs_its_frames_with_its_own_poses(tmp_path):

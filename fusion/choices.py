@@ -6,7 +6,7 @@ numpy, torch and SimpleITK), so that the ``usnav`` parsers can offer them as
 nothing.
 """
 
-__all__ = ["SLICE_PRESETS", "SIMILARITIES", "DEFAULT_MAX_MOTION", "FEMUR_SIZES"]
+__all__ = ["SLICE_PRESETS", "SIMILARITIES", "DEFAULT_MAX_MOTION", "FEMUR_SIZES", "FEMUR_STYLES"]
 
 # fusion.mrf.PRESETS: the 2D US–3D US searches (see fusion.mrf), paper = seed 003's Algorithm 1
 SLICE_PRESETS = ("paper", "fast")
@@ -24,3 +24,5 @@ FEMUR_SIZES = {
     "small": {"n_slices": 60, "image_size": (180, 144), "pixel_mm": 0.28},
     "tiny": {"n_slices": 24, "image_size": (120, 96), "pixel_mm": 0.42},
 }
+# fusion.phantoms.femur.STYLES: digital (seed 002's images) or fascia (like the real L14 recording)
+FEMUR_STYLES = ("digital", "fascia")

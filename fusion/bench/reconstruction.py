@@ -19,6 +19,9 @@ one run:
   surface row that the same echo-ridge step finds in each region (mm), with
   seconds per slice beside seed 002's 23.9 s (300 iterations on a 720 × 576
   image); our contour is also timed on full-resolution slices.
+
+``--real``: the real L14 bone sweep beside the phantoms, see
+:mod:`fusion.bench.femur_real`.
 """
 
 from __future__ import annotations
@@ -243,6 +246,11 @@ def run_femur_benchmark(quick: bool = False, seed: int = 2, out=None) -> list[di
 
 
 def _bench(args: argparse.Namespace) -> int:
+    if args.real:
+        from fusion.bench.femur_real import run_real_benchmark
+
+        run_real_benchmark(quick=args.quick, seed=args.seed, data=args.data, out=args.out)
+        return 0
     run_femur_benchmark(quick=args.quick, seed=args.seed, out=args.out)
     return 0
 
@@ -257,4 +265,9 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="40 slices instead of 297 (a minute)")
     p.add_argument("--seed", type=int, default=2)
     p.add_argument("--out", metavar="DIR", help="folder (or .json file) for the JSON report")
+    p.add_argument("--real", action="store_true",
+                   help="the real L14 bone sweep (no true mesh: mesh against each frame's echo "
+                   "ridge, split-half surfaces) beside the digital and fascia phantoms")
+    p.add_argument("--data", metavar="DIR", help="folder holding plus-bone-l14/ (default "
+                   "../shared/data)")
     p.set_defaults(func=_bench)

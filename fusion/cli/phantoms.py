@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fusion.choices import FEMUR_SIZES
+from fusion.choices import FEMUR_SIZES, FEMUR_STYLES
 
 __all__ = ["add_phantom_commands"]
 
@@ -25,7 +25,8 @@ def _cmd_femur(args: argparse.Namespace) -> int:
     from fusion.phantoms.femur import SLICE_SPACING_MM, make_femur_case, write_femur_case
 
     check_output(args.out, "--out", folder=True)
-    case = make_femur_case(seed=args.seed, size=args.size, n_slices=args.slices)
+    case = make_femur_case(seed=args.seed, size=args.size, n_slices=args.slices,
+                           style=args.style)
     files = write_femur_case(case, args.out)
     cols, rows = case.sequence.image_size
     print(f"femur phantom (seed {case.seed}, {len(case.sequence)} slices of {cols}×{rows} px, "
@@ -46,6 +47,9 @@ def _add_femur(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--size", choices=sorted(FEMUR_SIZES), default="paper",
                    help="paper: 297 slices of 720×576 px (default); small/tiny for tests")
     p.add_argument("--slices", type=int, default=None, help="number of slices (default: size's)")
+    p.add_argument("--style", choices=FEMUR_STYLES, default="digital",
+                   help="digital: seed 002's images (default); fascia: bright fascia lines, a grey "
+                   "shadow and black columns beside the field, like the real L14 bone recording")
     p.set_defaults(func=_cmd_femur)
 
 

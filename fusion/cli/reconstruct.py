@@ -29,7 +29,8 @@ def _settings_from_args(args):
         box = tuple(parse_numbers(args.init_box, "--init-box", 4).tolist())
     return FemurSettings(voxel_mm=args.voxel, smooth_iterations=args.smooth,
                          decimate=args.decimate, align=not args.no_align, init_box=box,
-                         intensity_volume=bool(args.volume_out))
+                         intensity_volume=bool(args.volume_out),
+                         segmentation=args.segmentation)
 
 
 def _check_out(path, what: str, suffixes) -> Path:
@@ -51,6 +52,7 @@ def _read_sequence(path):
 
 
 def _cmd_femur(args: argparse.Namespace) -> int:
+    import numpy as np
     from tqdm import tqdm
 
     from calib.io import load_image_to_probe
@@ -65,6 +67,7 @@ def _cmd_femur(args: argparse.Namespace) -> int:
     vol_out = _check_out(args.volume_out, "--volume-out", VOLUME_SUFFIXES) \
         if args.volume_out else None
     rep_out = _check_out(args.report, "--report", (".png",)) if args.report else None
+    con_out = _check_out(args.contours, "--contours", (".png",)) if args.contours else None
     settings = _settings_from_args(args)
     p = load_image_to_probe(args.image_to_probe) if args.image_to_probe else None
     t0 = time.perf_counter()
@@ -86,14 +89,24 @@ def _cmd_femur(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     files = write_femur_outputs(result, mesh_out, vol_out, rep_out)
+    if con_out is not None:
+        from fusion.reconstruction.real_checks import contour_picture
+
+        files["contours"] = contour_picture(result, seq.frames, con_out)
     t = result.timings
     print(f"femur: {result.frames_used} of {result.frames_total} slices, reduced ×{result.reduce}, "
           f"{result.mesh.n_cells} triangles ({result.upper.n_cells} on the upper surface) "
           f"in {t['total'] + t_read:.1f} s")
+    found = result.frames_used - len(result.skipped_frames)
+    skipped = result.skipped_frames
+    conf = "" if result.confidence is None else \
+        f", echo confidence median {float(np.median(result.confidence)):.2f}"
+    print(f"bone ({result.segmentation}) found on {found} of {result.frames_used} frames{conf}"
+          + (f"; no bone seen, skipped: frames {', '.join(map(str, skipped))}" if skipped else ""))
     print(f"stages (s): read {t_read:.2f}, " + ", ".join(
         f"{k} {t[k]:.2f}" for k in ("prepare", "denoise", "align", "segment", "compound", "mesh")))
     for key, path in files.items():
-        print(f"  {key:7s} {path}")
+        print(f"  {key:8s} {path}")
     return 0
 
 
@@ -176,8 +189,14 @@ def add_reconstruct_commands(subparsers: argparse._SubParsersAction) -> None:
                    "femur.stl)")
     p.add_argument("--volume-out", help="compounded denoised volume (.nrrd, .mha, .nii.gz)")
     p.add_argument("--report", help="PNG picture of the stages and the mesh")
+    p.add_argument("--contours", metavar="PNG", help="PNG of every frame with the bone surface "
+                   "found (red) and the mesh cut by the frame's plane (cyan)")
     p.add_argument("--init-box", metavar="U0,V0,U1,V1",
                    help="initial curve on the first frame, pixels (default: found automatically)")
+    p.add_argument("--segmentation", choices=("auto", "contour", "echo"), default="auto",
+                   help="contour: seed 002's eq. 4-5 from the init box or the automatic start; "
+                   "echo: the bone echo found by its shadow and continuity (real B-mode); "
+                   "auto (default): contour where its automatic start finds the bone, else echo")
     p.add_argument("--voxel", type=float, default=0.3, help="voxel size in the image plane, mm")
     p.add_argument("--smooth", type=int, default=20, help="Taubin smoothing iterations (20)")
     p.add_argument("--decimate", type=float, default=0.0, help="fraction of triangles to remove")

@@ -10,6 +10,11 @@ and runs marching cubes. One module per step:
 - :mod:`.denoising` — MAP–TV Rayleigh denoiser, baselines, PSNR/SSIM;
 - :mod:`.alignment` — NCC slice alignment with bounded drift;
 - :mod:`.segmentation` — the eq. 4–5 contour, echo ridge, bone masks, baselines;
+- :mod:`.bone_echo` — bone on real B-mode without a start region: imaging field,
+  shadow score, dynamic programming across columns, continuity across frames,
+  per-frame confidence;
+- :mod:`.real_checks` — checks of a surface without a true mesh: mesh against
+  each frame's echo ridge, split-half surfaces, per-frame contour picture;
 - :mod:`.compounding` — PLUS-style freehand compounding (nearest/linear, mean);
 - :mod:`.volume` — a tracked sequence's chain and its compounded volume;
 - :mod:`.surface` — marching cubes, smoothing, decimation, mesh files, picture;
@@ -21,6 +26,7 @@ the benchmark (``usnav bench femur``) in :mod:`fusion.bench.reconstruction`.
 """
 
 from fusion.reconstruction.alignment import align_sweep, ncc_shift
+from fusion.reconstruction.bone_echo import EchoSettings, detect_bone, imaging_field
 from fusion.reconstruction.compounding import (
     VolumeGrid,
     compound,
@@ -41,6 +47,9 @@ from fusion.reconstruction.segmentation import ContourSettings, echo_ridge, segm
 from fusion.reconstruction.volume import image_to_reference, reconstruct_volume
 
 __all__ = [
+    "EchoSettings",
+    "detect_bone",
+    "imaging_field",
     "align_sweep",
     "ncc_shift",
     "VolumeGrid",

@@ -2,7 +2,8 @@
 
 One robot-swept (or tracked) sequence in, one bone surface mesh out:
 
-1. *prepare*: frames with a valid pose, reduced by averaging power over
+1. *prepare*: frames with a valid pose, cut to the imaging field (the
+   scanner's black margins left out), reduced by averaging power over
    f×f pixels to about ``target_pixel_mm`` (seed 002 works on 720 × 576
    frames; the reduction keeps the Rayleigh scale, see
    :func:`~fusion.reconstruction.denoising.multilook`);
@@ -12,7 +13,12 @@ One robot-swept (or tracked) sequence in, one bone surface mesh out:
    (:mod:`~fusion.reconstruction.alignment`);
 4. *segment*: the geometric active contour of eq. 4–5 carried slice to
    slice, then the echo ridge in each column and a partial-volume bone mask
-   below it (:mod:`~fusion.reconstruction.segmentation`);
+   below it (:mod:`~fusion.reconstruction.segmentation`); or, on real B-mode
+   whose shadow is not dark to the bottom of the frame (the contour's
+   automatic start then finds nothing), the bone echo found by its shadow
+   and its continuity across columns and frames, with a confidence per
+   frame and the frames without visible bone skipped
+   (:mod:`~fusion.reconstruction.bone_echo`);
 5. *compound*: every pixel placed by the calibration chain (eq. 1–2:
    ``reference_from_image = reference_from_probe · probe_from_image``, with
    the alignment's in-plane correction) into a grid aligned with the sweep
@@ -36,6 +42,7 @@ import SimpleITK as sitk
 
 from calib.io.atomic import atomic_path, atomic_write
 from fusion.reconstruction.alignment import align_sweep, offset_transforms
+from fusion.reconstruction.bone_echo import EchoSettings, detect_bone, imaging_field
 from fusion.reconstruction.compounding import (
     VolumeGrid,
     compound,
@@ -46,6 +53,7 @@ from fusion.reconstruction.segmentation import (
     ContourSettings,
     bone_mask_from_ridge,
     echo_ridge,
+    initial_region,
     segment_stack,
 )
 from fusion.reconstruction.surface import (
@@ -72,6 +80,7 @@ __all__ = [
 ]
 
 STAGES = ("prepare", "denoise", "align", "segment", "compound", "mesh")
+SEGMENTATIONS = ("auto", "contour", "echo")
 Progress = Callable[[str, int, int], None]
 
 
@@ -89,6 +98,9 @@ class FemurSettings:
     trend_slices: int = 20             # alignment: anatomy trend half-window (slices)
     contour: ContourSettings = field(default_factory=ContourSettings)
     init_box: tuple[float, float, float, float] | None = None   # first frame, original pixels
+    segmentation: str = "auto"         # contour (eq. 4-5), echo (bone_echo), auto: see docstring
+    echo: EchoSettings = field(default_factory=EchoSettings)
+    crop_field: bool = True            # leave out the black margins beside the imaging field
     thickness_mm: float = 3.0          # bone mask below the surface
     voxel_mm: float = 0.3
     interpolation: str = "linear"
@@ -103,6 +115,9 @@ class FemurSettings:
             raise ValueError("settings: target_pixel_mm, voxel_mm and thickness_mm must be > 0")
         if self.reduce is not None and (int(self.reduce) != self.reduce or self.reduce < 1):
             raise ValueError(f"settings: reduce must be a positive integer, got {self.reduce}")
+        if self.segmentation not in SEGMENTATIONS:
+            raise ValueError(f"settings: segmentation must be one of {', '.join(SEGMENTATIONS)}, "
+                             f"got {self.segmentation!r}")
         if self.max_shift_mm <= 0:
             raise ValueError(f"settings: max_shift_mm must be > 0, got {self.max_shift_mm}")
 
@@ -126,12 +141,30 @@ class FemurResult:
     beam_direction: np.ndarray
     preview: dict
     settings: FemurSettings
+    segmentation: str = "contour"      # the method that ran
+    frame_index: np.ndarray | None = None      # (n,) sequence index of each frame used
+    found: np.ndarray | None = None            # (n,) bone seen in that frame
+    confidence: np.ndarray | None = None       # (n,) echo confidence (echo method)
+    surface_rows: np.ndarray | None = None     # (n, c) bone row (original pixels), NaN: none,
+    surface_columns: np.ndarray | None = None  # (c,) at these original pixel columns
+    reference_from_image: np.ndarray | None = None  # (n, 4, 4) with the alignment's correction
+
+    @property
+    def skipped_frames(self) -> list[int]:
+        """Sequence indices of the frames in which no bone was seen (left out of the mesh)."""
+        if self.found is None or self.frame_index is None:
+            return []
+        return [int(i) for i in self.frame_index[~self.found]]
 
     def summary(self) -> dict:
         return {
             "frames": self.frames_total,
             "frames_used": self.frames_used,
             "slices_without_bone": self.slices_without_bone,
+            "segmentation": self.segmentation,
+            "skipped_frames": self.skipped_frames,
+            "confidence": None if self.confidence is None else
+            [round(float(c), 4) for c in self.confidence],
             "reduce": self.reduce,
             "vertices": int(self.mesh.n_points),
             "triangles": int(self.mesh.n_cells),
@@ -211,11 +244,17 @@ def reconstruct_femur(seq, probe_from_image=None, reference: str = "Tracker",
         raise ValueError("image-to-probe: the pixel spacing (column norms) is zero")
     f = int(settings.reduce) if settings.reduce else max(
         1, int(round(settings.target_pixel_mm / min(su, sv))))
-    frames = multilook(seq.frames[idx], f)
+    u0, v0 = 0, 0
+    raw = seq.frames[idx]
+    if settings.crop_field:
+        u0, v0, u1, v1 = imaging_field(raw)
+        raw = raw[:, v0:v1 + 1, u0:u1 + 1]
+    frames = multilook(raw, f)
     n, rows, cols = frames.shape
     reduced_to_full = np.eye(4)
     reduced_to_full[0, 0] = reduced_to_full[1, 1] = f
-    reduced_to_full[0, 3] = reduced_to_full[1, 3] = (f - 1) / 2.0
+    reduced_to_full[0, 3] = (f - 1) / 2.0 + u0
+    reduced_to_full[1, 3] = (f - 1) / 2.0 + v0
     timings["prepare"] = time.perf_counter() - t0
     _notify(progress, "prepare", 1, 1)
 
@@ -244,16 +283,26 @@ def reconstruct_femur(seq, probe_from_image=None, reference: str = "Tracker",
     init = None
     if settings.init_box is not None:
         b = np.asarray(settings.init_box, dtype=np.float64)
-        init = (b - (f - 1) / 2.0) / f
-    masks, contour_its = segment_stack(denoised, init, alignment.consecutive_px,
-                                       settings.contour,
-                                       lambda k: _notify(progress, "segment", k + 1, n))
+        init = (b - (f - 1) / 2.0) / f - np.array([u0, v0, u0, v0]) / f
+    method = _segmentation_method(settings, denoised[0], pix_mm)
+    confidence = None
+    if method == "contour":
+        masks, contour_its = segment_stack(denoised, init, alignment.consecutive_px,
+                                           settings.contour,
+                                           lambda k: _notify(progress, "segment", k + 1, n))
+        ridges = np.stack([echo_ridge(denoised[k], masks[k]) for k in range(n)])
+    else:
+        det = detect_bone(denoised, pix_mm, settings.echo)
+        ridges, confidence, contour_its = det.rows, det.confidence, [0] * n
+        v = np.arange(rows)[:, None]
+        masks = np.isfinite(ridges)[:, None, :] & (v[None] >= np.nan_to_num(ridges)[:, None, :])
+        _notify(progress, "segment", n, n)
     thickness_px = settings.thickness_mm / (sv * f)
     bone = np.zeros((n, rows, cols), dtype=np.float32)
     boxes = []
     no_bone = 0
     for k in range(n):
-        ridge = echo_ridge(denoised[k], masks[k])
+        ridge = ridges[k]
         bone[k] = bone_mask_from_ridge(ridge, (rows, cols), thickness_px)
         ok = np.isfinite(ridge)
         if not ok.any():
@@ -264,7 +313,8 @@ def reconstruct_femur(seq, probe_from_image=None, reference: str = "Tracker",
         boxes.append((us.min() - 1, np.nanmin(ridge) - 1, us.max() + 1,
                       min(rows - 1, np.nanmax(ridge) + thickness_px + 1)))
     if no_bone == n:
-        raise ValueError("segmentation: no bone surface found in any slice")
+        raise ValueError(f"segmentation: no bone surface found in any of the {n} frames tried "
+                         f"({method}); is there bone with an acoustic shadow in the sweep?")
     timings["segment"] = time.perf_counter() - t
 
     # 5. compound -----------------------------------------------------------------------------
@@ -274,7 +324,8 @@ def reconstruct_femur(seq, probe_from_image=None, reference: str = "Tracker",
     have = [k for k in range(n) if boxes[k] is not None]
     grid = _sweep_grid(ref_from_reduced[have], [_frame_corners(cols, rows, boxes[k])
                                                 for k in have], settings.voxel_mm)
-    frac, weight = compound(bone, ref_from_reduced, grid, settings.interpolation,
+    # frames where no bone was seen are left out, not compounded as "no bone here"
+    frac, weight = compound(bone[have], ref_from_reduced[have], grid, settings.interpolation,
                             device=settings.device)
     frac = fill_holes(frac, weight, max_radius=2)
     fraction = grid.image(frac.astype(np.float32))
@@ -303,13 +354,38 @@ def reconstruct_femur(seq, probe_from_image=None, reference: str = "Tracker",
 
     mid = n // 2
     preview = {"index": int(idx[mid]), "raw": frames[mid], "denoised": denoised[mid],
-               "mask": masks[mid], "ridge": echo_ridge(denoised[mid], masks[mid]),
+               "mask": masks[mid], "ridge": ridges[mid],
                "consecutive_px": alignment.consecutive_px, "pixel_mm": pix_mm}
+    found = np.isfinite(ridges).any(axis=1)
     return FemurResult(mesh=mesh, upper=upper, fraction=fraction, intensity=intensity,
                        offsets_mm=offsets_full * np.array([su, sv]), timings=timings,
                        denoise_iterations=den.iterations, contour_iterations=contour_its,
                        frames_total=len(seq), frames_used=int(n), slices_without_bone=no_bone,
-                       reduce=f, beam_direction=beam, preview=preview, settings=settings)
+                       reduce=f, beam_direction=beam, preview=preview, settings=settings,
+                       segmentation=method, frame_index=idx, found=found, confidence=confidence,
+                       surface_rows=ridges * f + (f - 1) / 2.0 + v0,
+                       surface_columns=np.arange(cols) * f + (f - 1) / 2.0 + u0,
+                       reference_from_image=m @ offset_transforms(offsets_full))
+
+
+def _segmentation_method(settings: FemurSettings, first, pixel_mm: float) -> str:
+    """``auto``: seed 002's contour where it has a start: an init box, or its automatic start
+    (an echo over a shadow dark to the bottom of the frame) covering at least 70 % of the
+    columns where the echo detection sees bone in the first frame; else the echo detection."""
+    if settings.segmentation != "auto":
+        return settings.segmentation
+    if settings.init_box is not None:
+        return "contour"
+    try:
+        start = initial_region(first).any(axis=0)
+    except ValueError:
+        return "echo"
+    try:
+        seen = np.isfinite(detect_bone(first[None], pixel_mm, settings.echo).rows[0])
+    except ValueError:
+        return "contour"          # no echo in the first frame either: the contour's start
+    return "contour" if np.count_nonzero(start & seen) >= 0.7 * np.count_nonzero(seen) \
+        else "echo"
 
 
 VOLUME_SUFFIXES = (".nrrd", ".nhdr", ".mha", ".mhd", ".nii", ".nii.gz")
@@ -342,7 +418,9 @@ def _report_figure(result: FemurResult, path: Path) -> None:
     ax.imshow(p["denoised"], cmap="gray")
     ax.contour(p["mask"], [0.5], colors="r", linewidths=0.8)
     ax.plot(np.arange(len(p["ridge"])), p["ridge"], "c-", lw=1.0)
-    ax.set_title("active contour (red), bone surface (cyan)")
+    ax.set_title("active contour (red), bone surface (cyan)" if result.segmentation == "contour"
+                 else f"bone echo (cyan), found on {int(result.found.sum())} of "
+                 f"{result.frames_used} frames")
     ax = fig.add_subplot(2, 3, 4)
     ax.plot(result.offsets_mm[:, 0], label="lateral")
     ax.plot(result.offsets_mm[:, 1], label="depth")

@@ -40,6 +40,10 @@ true bone surface, so this package makes one from a seed:
   envelope (no log compression), as the Rayleigh model of the denoiser needs.
   The noise-free image (the Rayleigh mean at every pixel) is kept for
   denoising scores.
+- **Styles**: ``style="digital"`` (the above) or ``style="fascia"``, made to
+  look like the real L14 bone recording: intermuscular fascia lines as bright
+  as the bone echo, a grey rather than black shadow, and black columns beside
+  the imaging field (57 % of the frame's width); same leg, poses and truth.
 - **Truth**: the outer (periosteal) bone surface as a triangle mesh in the
   world frame at the leg's rest pose (LPS), the canal surface, the visible
   part of the surface (normals within 60° of the beam, inside the swept

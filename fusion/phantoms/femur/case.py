@@ -1,10 +1,16 @@
-"""The digital femur case: the simulated sweep, its ground truth and writer."""
+"""The digital femur case: the simulated sweep, its ground truth and writer.
+
+``style`` picks the look of the images (:data:`~fusion.phantoms.femur.render.STYLES`):
+``digital`` (seed 002's) or ``fascia`` (bright fascia lines, a grey shadow and black
+columns beside the field, like the real ``plus-bone-l14`` recording); the leg, the
+robot poses and the truth are the same for one seed.
+"""
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +31,7 @@ from fusion.phantoms.femur.render import (
     ECHO_AMPLITUDE,
     ECHO_SIGMA_MM,
     PSF_SIGMA_MM,
+    STYLES,
     _render_slice,
     _Texture,
 )
@@ -68,6 +75,8 @@ class FemurCase:
     z_sweep: tuple[float, float]
     pixel_mm: float
     seconds: float = 0.0
+    style: str = "digital"
+    field_columns: tuple[int, int] | None = None   # first, last imaged column; None: all
 
     def surface_mesh(self, canal: bool = False):
         """True bone surface (or canal), world frame at the leg's rest pose, LPS mm."""
@@ -88,6 +97,8 @@ class FemurCase:
         ny = np.sin(theta)[None] / b[:, None]
         cos_beam = -ny / np.sqrt(nx * nx + ny * ny)
         cols, _ = self.sequence.image_size
+        if self.field_columns is not None:
+            cols = self.field_columns[1] - self.field_columns[0] + 1
         half_width = self.pixel_mm * (cols - 1) / 2 - 1.0
         order = np.argsort(self.leg_from_probe[:, 2, 3])
         probe_x = np.interp(zs, self.leg_from_probe[order, 2, 3],
@@ -103,7 +114,8 @@ class FemurCase:
         m = self.leg_from_probe[k] @ self.probe_from_image
         v = np.arange(rows, dtype=np.float64)
         out = np.full(cols, np.nan)
-        for u in range(cols):
+        u_lo, u_hi = self.field_columns or (0, cols - 1)
+        for u in range(u_lo, u_hi + 1):
             p = m[:3, 0] * u + np.outer(v, m[:3, 1]) + m[:3, 3]
             cx, cy = self.anatomy.centre(p[:, 2])
             a, b = self.anatomy.semi_axes(p[:, 2])
@@ -120,6 +132,8 @@ class FemurCase:
         return {
             "seed": self.seed,
             "size": self.size,
+            "style": self.style,
+            "field_columns": None if self.field_columns is None else list(self.field_columns),
             "source": "usnav phantom femur",
             "frames": len(self.sequence),
             "image_size": list(self.sequence.image_size),
@@ -143,6 +157,16 @@ class FemurCase:
         }
 
 
+def _extra_septa(rng: np.random.Generator, anat: FemurAnatomy, n: int) -> list[dict]:
+    """More intermuscular fascia lines (the ``fascia`` style), in the muscle above the bone."""
+    top = float(min(anat.depth_top)) - 2.0
+    return [{"kind": "muscle", "depth": float(rng.uniform(anat.fat_mm + 2.0, top)),
+             "ax": float(rng.uniform(0.3, 1.5)), "kx": float(2 * np.pi / rng.uniform(25, 60)),
+             "px": float(rng.uniform(0, 2 * np.pi)), "az": float(rng.uniform(0.5, 2.0)),
+             "kz": float(2 * np.pi / rng.uniform(40, 120)), "pz": float(rng.uniform(0, 2 * np.pi))}
+            for _ in range(n)]
+
+
 def _check_size(size: str) -> dict:
     if size not in SIZES:
         raise ValueError(f"size: expected one of {sorted(SIZES)}, got {size!r}")
@@ -150,14 +174,20 @@ def _check_size(size: str) -> dict:
 
 
 def make_femur_case(seed: int = 2, size: str = "paper", n_slices: int | None = None,
-                    keep_clean: bool = False, motion: bool = True) -> FemurCase:
+                    keep_clean: bool = False, motion: bool = True,
+                    style: str = "digital") -> FemurCase:
     """Simulate one robot sweep along a thigh; the same ``seed`` gives the same leg at every size.
 
     ``n_slices`` overrides the size's slice count (slices stay 0.6061 mm
     apart, centred on the femur's mid-shaft). ``motion=False`` leaves out the
-    probe-placement errors and leg sway (the poses are then exact).
+    probe-placement errors and leg sway (the poses are then exact). ``style``:
+    ``digital`` or ``fascia`` (see the module docstring); with ``fascia`` the
+    size's frame is the imaging field and black columns widen it on both sides.
     """
     spec = _check_size(size)
+    if style not in STYLES:
+        raise ValueError(f"style: expected one of {sorted(STYLES)}, got {style!r}")
+    look = STYLES[style]
     n = spec["n_slices"] if n_slices is None else int(n_slices)
     if n < 2:
         raise ValueError(f"n_slices: need at least 2 slices, got {n}")
@@ -171,6 +201,14 @@ def make_femur_case(seed: int = 2, size: str = "paper", n_slices: int | None = N
     motion_rng = np.random.default_rng([seed, 3])
     speckle_rng = np.random.default_rng([seed, 4, n, cols])
     p = _probe_from_image(image_size, pixel_mm)
+    p_field = p
+    margin = int(round(cols * (1.0 / look["field_fraction"] - 1.0) / 2.0))
+    render_anat = anat
+    if margin or look["extra_septa"]:
+        # the full frame's pixel u is the field's u − margin
+        p = p_field @ tf.make_transform(np.eye(3), [-float(margin), 0.0, 0.0])
+        render_anat = replace(anat, septa=anat.septa + _extra_septa(
+            np.random.default_rng([seed, 6]), anat, look["extra_septa"]))
 
     # Nominal sweep: hip → knee (z decreasing), probe axes x lateral, y depth (+y), z superior.
     zs = sweep / 2 - SLICE_SPACING_MM * np.arange(n)
@@ -206,21 +244,22 @@ def make_femur_case(seed: int = 2, size: str = "paper", n_slices: int | None = N
     for k in (0, n - 1):
         for u in (0, cols - 1):
             for v in (0, rows - 1):
-                corners.append(tf.apply(leg_from_world[k] @ true_probe[k] @ p,
+                corners.append(tf.apply(leg_from_world[k] @ true_probe[k] @ p_field,
                                         [u, v, 0.0])[0])
     corners = np.array(corners)
     texture = _Texture(np.random.default_rng([seed, 5]), corners.min(0) - 3, corners.max(0) + 3)
 
-    frames = np.empty((n, rows, cols), dtype=np.uint8)
-    clean = np.empty((n, rows, cols), dtype=np.float32) if keep_clean else None
+    full_cols = cols + 2 * margin
+    frames = np.zeros((n, rows, full_cols), dtype=np.uint8)
+    clean = np.zeros((n, rows, full_cols), dtype=np.float32) if keep_clean else None
     shift_px = np.zeros((n, 2))
     for k in range(n):
-        leg_from_image = leg_from_world[k] @ true_probe[k] @ p
-        img, cl = _render_slice(anat, texture, leg_from_image, image_size, pixel_mm,
-                                speckle_rng, keep_clean)
-        frames[k] = img
+        leg_from_image = leg_from_world[k] @ true_probe[k] @ p_field
+        img, cl = _render_slice(render_anat, texture, leg_from_image, image_size, pixel_mm,
+                                speckle_rng, keep_clean, look)
+        frames[k, :, margin:margin + cols] = img
         if clean is not None:
-            clean[k] = cl
+            clean[k, :, margin:margin + cols] = cl
         # True in-plane shift of the content at the bone top: where the recorded pose
         # and the rest leg put a point vs where it is imaged.
         cx, cy = anat.centre(zs[k])
@@ -243,7 +282,8 @@ def make_femur_case(seed: int = 2, size: str = "paper", n_slices: int | None = N
                      anatomy=anat, shift_px=shift_px, shift_mm=shift_px * pixel_mm,
                      leg_from_probe=leg_from_world @ true_probe,
                      clean=clean, z_sweep=(float(zs[0]), float(zs[-1])), pixel_mm=pixel_mm,
-                     seconds=time.perf_counter() - t_start)
+                     seconds=time.perf_counter() - t_start, style=style,
+                     field_columns=(margin, margin + cols - 1) if margin else None)
 
 
 def _save_mesh(path: Path, mesh) -> None:

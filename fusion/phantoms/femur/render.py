@@ -5,6 +5,15 @@ muscle texture) and blurred by a Gaussian PSF (Rayleigh envelope), a specular
 bone echo falling with the incidence angle, the acoustic shadow below the
 bone, net depth attenuation, electronic noise and a linear 8-bit display; and
 the noise-free image (the Rayleigh mean) on request.
+
+Two styles (:data:`STYLES`): ``digital``, seed 002's images; ``fascia``, made
+to look like the real L14 bone recording (``plus-bone-l14``): intermuscular
+fascia lines as bright as the bone echo (more of them, in pieces a few
+millimetres to centimetres long), a shadow that is grey
+rather than black (60 % of the amplitude through, and the bone's inside
+echoing like muscle: the recording's reverberation), and the frame
+wider than the linear field with black columns beside it (the field is 57 %
+of the width, as 467 of 820 columns there).
 """
 
 from __future__ import annotations
@@ -26,6 +35,16 @@ SHADOW_TRANSMISSION = 0.03
 ATTENUATION_PER_MM = 0.01        # net amplitude fall-off after TGC
 ELECTRONIC_NOISE = 0.04
 DISPLAY_GAIN = 45.0              # grey level per envelope unit (muscle mean ≈ 40)
+# rendering styles: septum/fascia echo gain, shadow transmission, field share of the frame width,
+# extra intermuscular fascia lines
+STYLES = {
+    "digital": {"septum_gain": 1.0, "fascia_gain": 1.0, "shadow_transmission": SHADOW_TRANSMISSION,
+                "cortex_gain": 1.0, "field_fraction": 1.0, "extra_septa": 0,
+                "fascia_segments": False},
+    "fascia": {"septum_gain": 5.0, "fascia_gain": 2.0, "shadow_transmission": 0.6,
+               "cortex_gain": 2.5, "field_fraction": 0.57, "extra_septa": 3,
+               "fascia_segments": True},
+}
 ECHOGENICITY = {"skin": 2.0, "fat": 0.35, "septum": 1.8, "fascia": 3.0, "muscle": 1.0,
                 "cortex": 0.4}
 
@@ -68,7 +87,9 @@ class _Texture:
 
 def _render_slice(anat: FemurAnatomy, texture: _Texture, leg_from_image: np.ndarray,
                   image_size, pixel_mm: float, rng: np.random.Generator,
-                  want_clean: bool) -> tuple[np.ndarray, np.ndarray | None]:
+                  want_clean: bool, style: dict | None = None
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
+    style = STYLES["digital"] if style is None else style
     cols, rows = image_size
     # Pixel grid → leg coordinates: an affine map, (x, y, z) = A (u, v) + t
     a = leg_from_image
@@ -113,8 +134,8 @@ def _render_slice(anat: FemurAnatomy, texture: _Texture, leg_from_image: np.ndar
     amp[depth < 1.2] = ECHOGENICITY["skin"]
     amp[depth < 0.0] = 0.0                             # gel / air above the skin
     near = np.abs(depth - anat.fat_mm) < 0.8
-    amp[near] += ECHOGENICITY["fascia"] * np.exp(-0.5 * ((depth[near] - anat.fat_mm) / 0.18)
-                                                 ** 2)
+    amp[near] += style["fascia_gain"] * ECHOGENICITY["fascia"] * np.exp(
+        -0.5 * ((depth[near] - anat.fat_mm) / 0.18) ** 2)
     step = max(1, int(round(1.0 / pixel_mm)))   # septa depths vary over centimetres
     xs, zs = x[::step, ::step], z[::step, ::step]
     for s in anat.septa:
@@ -122,17 +143,29 @@ def _render_slice(anat: FemurAnatomy, texture: _Texture, leg_from_image: np.ndar
             s["kz"] * zs + s["pz"])
         if d.shape != amp.shape:
             d = cv2.resize(d.astype(np.float32), (cols, rows), interpolation=cv2.INTER_LINEAR)
+        gain = style["septum_gain"]
+        if style["fascia_segments"]:
+            # short bright pieces rather than a line across the field (as in the recording):
+            # on where a slow sinusoid along x and z is high
+            on = np.clip(3.0 * (np.sin(2.7 * s["kx"] * xs + 3.0 * s["px"])
+                                + 0.5 * np.sin(0.8 * s["kz"] * zs + s["pz"])), 0.0, 1.0)
+            if on.shape != amp.shape:
+                on = cv2.resize(on.astype(np.float32), (cols, rows),
+                                interpolation=cv2.INTER_LINEAR)
+            gain = gain * on
         near = np.abs(depth - d) < 0.6
-        amp[near] += ECHOGENICITY["septum"] * 0.7 * np.exp(
+        if style["fascia_segments"]:
+            gain = gain[near]
+        amp[near] += gain * ECHOGENICITY["septum"] * 0.7 * np.exp(
             -0.5 * ((depth[near] - d[near]) / 0.15) ** 2)
     inside = rho < 1.0
-    amp[inside] = ECHOGENICITY["cortex"]
+    amp[inside] = style["cortex_gain"] * ECHOGENICITY["cortex"]
 
     # Acoustic shadow: everything along a beam (column) below the first bone pixel
     below = np.maximum.accumulate(inside, axis=0)
     sx_px = PSF_SIGMA_MM[0] / pixel_mm
     sy_px = PSF_SIGMA_MM[1] / pixel_mm
-    trans = 1.0 - (1.0 - SHADOW_TRANSMISSION) * _blur(below.astype(np.float32), sx_px, 0.0)
+    trans = 1.0 - (1.0 - style["shadow_transmission"]) * _blur(below.astype(np.float32), sx_px, 0.0)
     atten = np.exp(-ATTENUATION_PER_MM * np.clip(depth, 0, None)).astype(np.float32)
     amp = amp * trans * atten
 

@@ -100,3 +100,44 @@ def test_phantom_command_writes_sequence_and_truth(tmp_path, capsys):
     vis = np.array(json.loads((out / "visible_surface.json").read_text())["points"])
     assert surface_distances(vis, mesh).max() < 0.05
     assert not list(out.glob(".*tmp*"))
+
+
+def test_fascia_style_looks_like_the_l14_recording_and_keeps_the_truth():
+    digital = make_femur_case(seed=5, size="tiny", n_slices=4)
+    c = make_femur_case(seed=5, size="tiny", n_slices=4, style="fascia")
+    u0, u1 = c.field_columns
+    frames = c.sequence.frames
+    # black columns beside the field (57 % of the width), the field the digital frame's size
+    assert u1 - u0 + 1 == 120 and frames.shape[2] == pytest.approx(120 / 0.57, abs=2)
+    assert frames[:, :, :u0].max() == 0 and frames[:, :, u1 + 1:].max() == 0
+    # the same leg, poses and truth: only the pictures change
+    assert np.allclose(c.sequence.transform("ProbeToTracker"),
+                       digital.sequence.transform("ProbeToTracker"))
+    assert np.allclose(c.leg_from_probe, digital.leg_from_probe)
+    rows = c.true_surface_rows(2)
+    assert np.allclose(rows[u0:u1 + 1], digital.true_surface_rows(2), equal_nan=True)
+    assert np.isnan(rows[:u0]).all() and np.isnan(rows[u1 + 1:]).all()
+    cols = np.flatnonzero(np.isfinite(rows))
+    pix = np.stack([cols, rows[cols], np.zeros(cols.size)], axis=1)
+    pts = apply(c.leg_from_probe[2] @ c.probe_from_image, pix)
+    assert surface_distances(pts, c.surface_mesh()).max() < 0.05
+    # fascia lines above the bone as bright as its echo; the shadow grey, not black
+    img = frames[2, :, u0:u1 + 1].astype(float)
+    r = rows[u0:u1 + 1]
+    u = int(np.nanargmin(r))
+    v = int(round(r[u]))
+    echo = img[v - 1:v + 2, u - 1:u + 2].max()
+    above = img[: v - 8]
+    assert np.percentile(above, 99.5) >= 0.8 * echo
+    tissue = np.median(above)
+    shadow = img[v + 10:, u - 2:u + 3].mean()
+    assert 0.3 * tissue < shadow < tissue
+    with pytest.raises(ValueError, match="style"):
+        make_femur_case(size="tiny", n_slices=2, style="cartoon")
+
+
+def test_the_phantom_commands_style_choices_are_the_renderers_styles():
+    from fusion.choices import FEMUR_STYLES
+    from fusion.phantoms.femur.render import STYLES
+
+    assert set(FEMUR_STYLES) == set(STYLES)

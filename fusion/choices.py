@@ -11,7 +11,7 @@ __all__ = ["SLICE_PRESETS", "SIMILARITIES", "DEFAULT_MAX_MOTION", "FEMUR_SIZES",
 # fusion.mrf.PRESETS: the 2D US–3D US searches (see fusion.mrf), paper = seed 003's Algorithm 1
 SLICE_PRESETS = ("paper", "fast")
 # fusion.mrf: the similarity of a slice to the 2D image
-SIMILARITIES = ("ssd", "ncc")
+SIMILARITIES = ("ssd", "ncc", "lncc")  # lncc: local 3×3-patch NCC (fusion.mrf.local_ncc)
 # fusion.mrf prior (seed 003 §IV-C): labels stay within this of the start, per parameter.
 # 20 mm covers the largest liver excursion of seed 003 eq. 7 (|a| = |(15, 7.5, 10)|
 # = 19.5 mm); 0.6 rad is the largest rotation deviation of its §V-B protocol.

@@ -3,6 +3,7 @@
 15 pairs, 3 starts each within 15 mm and 0.6 rad of the truth, on the
 digital abdomen (:mod:`fusion.phantoms.slice_pairs`); both presets beside the
 paper's figures (0.526 → 0.016 rad, 13.39 → 1.94 mm, about 120 s on 8 cores).
+``--suite`` runs issue 21's evaluation suite instead (:mod:`fusion.bench.slice_suite`).
 """
 
 from __future__ import annotations
@@ -224,6 +225,10 @@ def _bench(args: argparse.Namespace) -> int:
 
     if args.threads < 1:
         raise ValueError(f"--threads: expected a positive integer, got {args.threads}")
+    if args.suite:
+        from fusion.bench.slice_suite import suite_main
+
+        return suite_main(args)
     torch.set_num_threads(args.threads)
     presets = tuple(p.strip() for p in args.presets.split(",") if p.strip())
     pairs = args.pairs if args.pairs is not None else (3 if args.quick else 15)
@@ -265,9 +270,19 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
         "starts each within 15 mm and 0.6 rad; both presets in the same run, beside the "
         "paper's 0.526 → 0.016 rad, 13.39 → 1.94 mm, ≈120 s.")
     p.add_argument("--quick", action="store_true",
-                   help="3 pairs, 1 start, the small phantom, 1 paper-preset registration")
+                   help="3 pairs, 1 start, the small phantom, 1 paper-preset registration "
+                   "(with --suite: few frames per case, 1 start per range)")
+    p.add_argument("--suite", action="store_true",
+                   help="issue 21's suite: abdomen, real bone (PLUS L14), the independent "
+                   "linear-probe generator at 3 geometries; a table per case beside "
+                   "SimpleITK's registration framework")
+    p.add_argument("--cases", help="with --suite: comma list of cases (all: abdomen,bone,"
+                   "linear-seed003-f32,linear-fine-u8,linear-coarse-f32)")
+    p.add_argument("--methods", help="with --suite: comma list (fast-ssd,fast-ncc,sitk; also "
+                   "paper-ssd)")
     p.add_argument("--pairs", type=int, help="pairs (15; quick 3)")
-    p.add_argument("--starts", type=int, help="starts per pair (3; quick 1)")
+    p.add_argument("--starts", type=int, help="starts per pair (3; quick 1; with --suite: "
+                   "per frame and start range)")
     p.add_argument("--size", choices=("paper", "small"), help="phantom size (paper; quick small)")
     p.add_argument("--presets", default="fast,paper", help="comma list (fast,paper)")
     p.add_argument("--paper-registrations", type=int,

@@ -179,8 +179,9 @@ def add_register_commands(sub: argparse._SubParsersAction) -> None:
                    ".txt); default identity")
     s.add_argument("--preset", choices=sorted(SLICE_PRESETS), default="fast",
                    help="fast (default) or paper (seed 003's settings exactly; minutes to hours)")
-    s.add_argument("--similarity", choices=SIMILARITIES, default="ssd",
-                   help="ssd (seed 003) or ncc (images whose gain differs)")
+    s.add_argument("--similarity", choices=SIMILARITIES,
+                   help="ssd (seed 003), ncc (images whose gain differs) or lncc (local 3x3-"
+                   "patch NCC); default the preset's own: fast ncc, paper ssd")
     s.add_argument("--max-motion", default=",".join(str(v) for v in DEFAULT_MAX_MOTION),
                    help="prior: farthest each parameter may move from the start, ROT_RAD,"
                    "TRANS_MM (default %(default)s), or 'none'")

@@ -66,6 +66,19 @@ lets the finest level choose:
 3. at full resolution the 2 get ten steps on 8,000 fan pixels, and the one
    with the better similarity on every fan pixel is the result.
 
+The fast preset's cost is bounded by design, not by the image's size (issue
+21): an image of more than 80,000 pixels is first reduced by the smallest
+integer factor that brings it under (an 820 × 616 frame at 0.085 mm against
+0.5 mm voxels is searched as 273 × 205 pixels), never to pixels coarser than
+the volume's finest voxel (:func:`image_reduction`); every level samples a
+fixed number of pixels; the last hypotheses are judged on 40,000 fan pixels
+at most. The ``paper`` preset sets neither bound: Algorithm 1 on every pixel.
+
+Similarities: ``ssd`` (eq. 5, the mean over the pixels inside), ``ncc``
+(global, for images whose gain differs) and ``lncc``, local NCC over 3 × 3
+patches (:mod:`.local_ncc`), a structure-based similarity measured against
+both on the suite (``usnav bench slice-registration --suite``).
+
 The MRF iterations of Algorithm 1 are left out of ``fast``: an MRF iteration
 samples 265 slices where a Levenberg–Marquardt step samples 17, and running
 them on each hypothesis instead was slower and succeeded less often (the
@@ -73,7 +86,8 @@ measurements: README, ``usnav bench slice-registration``). Any level can
 still run them (``max_iterations`` > 0), with one hypothesis or several.
 
 Modules: :mod:`.settings` (levels, searches, presets), :mod:`.levels` (one
-level's MRF search, screen and Levenberg–Marquardt steps), :mod:`.registration`
+level's MRF search, screen and Levenberg–Marquardt steps), :mod:`.local_ncc`
+(the patch similarity), :mod:`.registration`
 (:func:`prepare_volume`, :func:`register_slice`).
 """
 
@@ -93,6 +107,7 @@ from fusion.mrf.levels import (
 )
 from fusion.mrf.registration import (
     SliceRegistrationResult,
+    image_reduction,
     prepare_volume,
     pyramid_factors,
     register_slice,
@@ -126,6 +141,7 @@ __all__ = [
     "mrf_level",
     "refine_level",
     "prepare_volume",
+    "image_reduction",
     "pyramid_factors",
     "register_slice",
     "with_levels",

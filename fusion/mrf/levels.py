@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion import slicing
+from fusion.mrf import local_ncc
 from fusion.mrf.settings import MAX_LABELS, LevelSettings
 
 __all__ = [
@@ -169,9 +170,13 @@ class _Problem:
         overlap = np.zeros(len(p))
         if inside_prior.any():
             self.slices += int(inside_prior.sum())
-            costs[inside_prior], overlap[inside_prior] = slicing.slice_costs(
-                self.volume, p[inside_prior], self.points, self.target, self.similarity,
-                self.min_overlap)
+            if self.similarity == "lncc":
+                costs[inside_prior], overlap[inside_prior] = local_ncc.lncc_costs(
+                    self.volume, p[inside_prior], self.points, self.target, self.min_overlap)
+            else:
+                costs[inside_prior], overlap[inside_prior] = slicing.slice_costs(
+                    self.volume, p[inside_prior], self.points, self.target, self.similarity,
+                    self.min_overlap)
         return costs, overlap
 
     def cost(self, z) -> float:
@@ -306,11 +311,23 @@ def refine_level(problem: _Problem, para, cost, iterations: int) -> tuple[np.nda
             probe[2 + 2 * i, i] -= h[i]
         values, inside = slicing.sample_slices(problem.volume, problem.params(probe),
                                                problem.points)
-        mask = inside.all(axis=0)
-        if mask.sum() < max(16, problem.min_overlap * len(problem.points)):
-            break
-        s = values[:, mask].astype(np.float64)
-        target = problem.target[mask].astype(np.float64)
+        if problem.similarity == "lncc":  # whole patches, each standardised
+            k = local_ncc.PATCH
+            whole = inside.reshape(len(inside), -1, k).all(axis=(0, 2))
+            if whole.sum() < max(2, problem.min_overlap * len(whole)):
+                break
+            s, _ = local_ncc.standardise_patches(
+                values.reshape(len(values), -1, k)[:, whole].astype(np.float64))
+            target, t_var = local_ncc.standardise_patches(
+                problem.target.reshape(-1, k)[whole].astype(np.float64))
+            s = (s * (t_var > 1e-6)[None, :, None]).reshape(len(s), -1)
+            target = (target * (t_var > 1e-6)[:, None]).reshape(-1)
+        else:
+            mask = inside.all(axis=0)
+            if mask.sum() < max(16, problem.min_overlap * len(problem.points)):
+                break
+            s = values[:, mask].astype(np.float64)
+            target = problem.target[mask].astype(np.float64)
         if problem.similarity == "ncc":
             s = (s - s.mean(axis=1, keepdims=True)) / np.maximum(s.std(axis=1, keepdims=True),
                                                                  1e-12)

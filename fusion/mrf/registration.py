@@ -20,11 +20,13 @@ import SimpleITK as sitk
 
 from calib import transforms as tf
 from fusion import slicing
+from fusion.mrf import local_ncc
 from fusion.mrf.levels import _Problem, global_level, mrf_level, refine_level, search_frame
 from fusion.mrf.pyramid import build_pyramid
 from fusion.mrf.settings import DEFAULT_MAX_MOTION, SIMILARITIES, resolve_settings
 
-__all__ = ["SliceRegistrationResult", "prepare_volume", "pyramid_factors", "register_slice"]
+__all__ = ["SliceRegistrationResult", "prepare_volume", "pyramid_factors", "register_slice",
+           "image_reduction"]
 
 
 def prepare_volume(volume: sitk.Image, preset="fast", device="auto") -> list:
@@ -136,6 +138,20 @@ def _image_input(image, spacing, mask):
     return slicing.check_image(image, spacing, mask)
 
 
+def image_reduction(shape, spacing, voxel, max_pixels: int | None) -> int:
+    """The integer factor a search first reduces an image by (1: none; see ``max_image_pixels``).
+
+    The smallest factor that brings ``rows × cols`` under ``max_pixels``, but
+    no more than keeps the reduced pixel at most the volume's finest voxel.
+    """
+    if max_pixels is None:
+        return 1
+    rows, cols = shape
+    need = math.ceil(math.sqrt(rows * cols / max_pixels))
+    allowed = max(1, math.floor(min(voxel) / max(spacing) + 1e-9))
+    return int(max(1, min(need, allowed)))
+
+
 def _subsample(mask: np.ndarray, n: int | None, rng: np.random.Generator) -> np.ndarray:
     flat = np.flatnonzero(mask.reshape(-1))
     if n is None or n >= len(flat):
@@ -144,7 +160,7 @@ def _subsample(mask: np.ndarray, n: int | None, rng: np.random.Generator) -> np.
 
 
 def register_slice(volume, image, spacing=None, init=None, preset="fast",
-                   similarity: str = "ssd", mask=None, max_motion=DEFAULT_MAX_MOTION,
+                   similarity: str | None = None, mask=None, max_motion=DEFAULT_MAX_MOTION,
                    seed=0, device="auto") -> SliceRegistrationResult:
     """Rigid ``us2d_from_us3d`` aligning a 2D US image with a 3D US volume (Algorithm 1).
 
@@ -157,10 +173,14 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
     (default identity). ``mask``: the ultrasound fan (True inside; default
     every pixel). ``max_motion``: the prior, (rotation rad, translation mm)
     or 6 values, the farthest any parameter may move from ``init`` (None: no
-    bound). ``seed`` draws the pixel subsets of presets that subsample.
+    bound). ``similarity``: ``"ssd"``, ``"ncc"`` or ``"lncc"``; None = the
+    preset's own (paper: SSD, eq. 5; fast: NCC). ``seed`` draws the pixel
+    subsets of presets that subsample.
     """
     start = time.perf_counter()
     settings = resolve_settings(preset)
+    if similarity is None:
+        similarity = settings.similarity
     if similarity not in SIMILARITIES:
         raise ValueError(f"similarity: expected one of {SIMILARITIES}, got {similarity!r}")
     pixels, sp, fan = _image_input(image, spacing, mask)
@@ -181,25 +201,38 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
     else:
         by_factor = {lv.factor: lv for lv in prepare_volume(volume, settings, device)}
     dev = next(iter(by_factor.values())).device
-    levels_2d = {lv.factor: lv for lv in slicing.image_pyramid(pixels, sp, fan,
-                                                               sorted(set(factors + (1,)),
-                                                                      reverse=True))}
+    # Cost bound: a large image is first reduced (its pixel (0, 0) then sits at ``offset``).
+    base = image_reduction(pixels.shape, sp, by_factor[1].spacing, settings.max_image_pixels)
+    offset = np.zeros(2)
+    if base > 1:
+        reduced = slicing.image_pyramid(pixels, sp, fan, (base,))[0]
+        pixels, sp, fan = reduced.pixels, reduced.spacing, reduced.mask
+        offset = np.asarray(reduced.origin)
+    image_factor = {f: max(1, round(f / base)) for f in factors + (1,)}
+    levels_2d = {lv.factor: lv for lv in slicing.image_pyramid(
+        pixels, sp, fan, sorted(set(image_factor.values()), reverse=True))}
     lo, hi = para0 - bound, para0 + bound
     if settings.pivot == "fan":
-        centre = np.append(levels_2d[1].points(np.flatnonzero(fan.reshape(-1))).mean(axis=0),
-                           0.0)
+        centre = np.append(levels_2d[1].points(np.flatnonzero(fan.reshape(-1))).mean(axis=0)
+                           + offset, 0.0)
         anchor = search_frame(para0, centre)
     else:  # the parameters themselves: rotate about the us3d origin
         centre, anchor = para0[3:].copy(), np.zeros(3)
     z0 = np.concatenate([para0[:3], np.zeros(3)])
 
     def problem_at(factor: int, n_pixels: int | None) -> _Problem:
-        img = levels_2d[factor]
-        idx = _subsample(img.mask, n_pixels, rng)
-        return _Problem(by_factor[factor], img.points(idx), img.pixels.reshape(-1)[idx],
-                        similarity, settings.min_overlap, lo, hi, centre, anchor)
+        img = levels_2d[image_factor[factor]]
+        if similarity == "lncc":  # patches of 9 samples, as many samples in all
+            idx = local_ncc.patch_indices(
+                img.mask, None if n_pixels is None else max(2, n_pixels // local_ncc.PATCH),
+                rng).reshape(-1)
+        else:
+            idx = _subsample(img.mask, n_pixels, rng)
+        return _Problem(by_factor[factor], img.points(idx) + offset,
+                        img.pixels.reshape(-1)[idx], similarity, settings.min_overlap, lo, hi,
+                        centre, anchor)
 
-    full = problem_at(1, None)
+    full = problem_at(1, settings.judge_pixels)
     before, overlap_before = (float(v[0]) for v in full.costs(z0[None]))
     if not math.isfinite(before):
         raise ValueError(
@@ -264,4 +297,5 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
                   "min_overlap": settings.min_overlap, "pivot": settings.pivot,
                   "pivot_us2d": centre.tolist(),
                   "max_motion": [None if not math.isfinite(b) else float(b) for b in bound],
+                  "image_reduction": base, "judge_pixels": settings.judge_pixels,
                   "levels": [asdict(lv) for lv in settings.levels]})

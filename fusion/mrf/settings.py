@@ -79,6 +79,13 @@ class SearchSettings:
     min_overlap: float = slicing.MIN_OVERLAP
     pivot: str = "fan"
     volume_axes: tuple[int, ...] = (0, 1, 2)  # volume axes the coarse levels reduce
+    # Cost bound (issue 21): an image of more pixels than this is first reduced by the
+    # smallest integer factor that brings it under (None: never, as the paper), but never to
+    # pixels coarser than the volume's finest voxel; the last level's hypotheses are judged
+    # on at most judge_pixels fan pixels (None: every one).
+    max_image_pixels: int | None = None
+    judge_pixels: int | None = None
+    similarity: str = "ssd"  # used where register_slice is given none (paper: eq. 5's SSD)
 
     def check(self) -> SearchSettings:
         k = self.labels
@@ -98,6 +105,13 @@ class SearchSettings:
         if not self.levels:
             raise ValueError("levels: a search needs at least one pyramid level")
         slicing._check_axes(self.volume_axes)
+        if self.similarity not in SIMILARITIES:
+            raise ValueError(f"similarity: expected one of {SIMILARITIES}, got "
+                             f"{self.similarity!r}")
+        for label, v in (("max_image_pixels", self.max_image_pixels),
+                         ("judge_pixels", self.judge_pixels)):
+            if v is not None and (not isinstance(v, int | np.integer) or v < 16):
+                raise ValueError(f"{label}: expected None or an integer of at least 16, got {v!r}")
         for i, lv in enumerate(self.levels):
             where = f"level {i + 1}"
             if not isinstance(lv.factor, int | np.integer) or lv.factor < 1:
@@ -135,7 +149,10 @@ _SEARCHES = {  # labels k, shrink λ and the levels of each preset
                         LevelSettings(2, 0.15, 3.0, max_iterations=0, pixels=2000,
                                       refine_iterations=10, keep=2),
                         LevelSettings(1, 0.1, 1.0, max_iterations=0, pixels=8000,
-                                      refine_iterations=10, keep=2))},
+                                      refine_iterations=10, keep=2)),
+             "max_image_pixels": 80_000, "judge_pixels": 40_000,
+             # the best across usnav bench slice-registration --suite (README)
+             "similarity": "ncc"},
 }
 # the presets are the names of fusion.choices.SLICE_PRESETS (the command line lists them
 # without loading torch), in its order

@@ -238,3 +238,58 @@ def test_prepare_volume_follows_the_preset_factors_and_axes():
     with pytest.raises(ValueError, match="axes"):
         mrf.register_slice(pair.us3d, pair.us2d, pair.spacing,
                            preset=replace(in_plane, volume_axes=(5,)))
+
+
+def test_image_reduction_bounds_the_pixels_but_not_below_the_voxel():
+    from fusion.mrf import image_reduction
+
+    # 820 × 616 at 0.085 mm against 0.5 mm voxels: 3, so 273 × 205 pixels are searched
+    assert image_reduction((616, 820), (0.085, 0.085), (0.5, 0.5, 0.5), 80_000) == 3
+    assert image_reduction((250, 300), (0.5, 0.5), (1.0, 1.0, 1.0), 80_000) == 1
+    # 600 × 500 at 0.25 mm against 0.34 mm voxels: a reduced pixel would outgrow the voxel
+    assert image_reduction((500, 600), (0.25, 0.25), (0.34, 0.34, 0.66), 80_000) == 1
+    assert image_reduction((616, 820), (0.085, 0.085), (0.5, 0.5, 0.5), None) == 1
+    assert mrf.PRESETS["paper"].max_image_pixels is None
+    assert mrf.PRESETS["paper"].judge_pixels is None
+
+
+def test_a_fine_image_is_reduced_and_still_registered(pair):
+    from dataclasses import replace
+
+    # the pair's image at 0.8 mm, upsampled 4 times (0.2 mm, 16× the pixels)
+    big = np.kron(pair.us2d, np.ones((4, 4), np.float32))
+    fan = np.kron(pair.fan, np.ones((4, 4), bool))
+    # pixel (0, 0) of the fine image is 1.5 fine pixels before the coarse one's centre
+    shift = np.array([0.0, 0.0, 0.0, 0.3, 0.3, 0.0])
+    truth = pair.params + shift
+    tight = replace(mrf.PRESETS["fast"], max_image_pixels=20_000)
+    init = truth + np.array([0.05, -0.04, 0.05, 2.0, -2.0, 1.5])
+    res = mrf.register_slice(pair.us3d, big, (0.2, 0.2), init, preset=tight, similarity="ncc",
+                             mask=fan, device="cpu")
+    assert res.settings["image_reduction"] == 2  # 320 × 240 over 20,000 pixels
+    assert np.linalg.norm(res.params[:3] - truth[:3]) < 0.02
+    assert np.linalg.norm(res.params[3:] - truth[3:]) < 0.6
+
+
+def test_local_ncc_scores_the_truth_best_and_registers(pair):
+    from fusion import slicing
+    from fusion.mrf import local_ncc
+
+    rng = np.random.default_rng(0)
+    level = slicing.volume_level(pair.us3d, "cpu")
+    idx = local_ncc.patch_indices(pair.fan, 300, rng)
+    assert idx.shape == (300, 9) and pair.fan.reshape(-1)[idx].all()
+    cols = pair.fan.shape[1]
+    pts = np.column_stack([idx.reshape(-1) % cols, idx.reshape(-1) // cols]) * pair.spacing[0]
+    target = pair.us2d.reshape(-1)[idx.reshape(-1)]
+    offs = np.array([np.zeros(6), [0, 0, 0, 0, 0, 2.0], [0.05, 0, 0, 0, 0, 0]])
+    costs, overlap = local_ncc.lncc_costs(level, pair.params + offs, pts, target)
+    assert np.argmin(costs) == 0 and costs[0] < 0.7 and overlap[0] == 1.0
+    # a gain and offset change nothing
+    again, _ = local_ncc.lncc_costs(level, pair.params + offs, pts, 3.0 * target + 50.0)
+    np.testing.assert_allclose(again, costs, rtol=1e-6)  # float32 pixels
+    init = pair.params + np.array([0.06, -0.05, 0.04, 2.5, -2.0, 2.0])
+    res = mrf.register_slice(pair.us3d, pair.us2d, pair.spacing, init, preset="fast",
+                             similarity="lncc", mask=pair.fan, device="cpu")
+    assert np.linalg.norm(res.params[:3] - pair.params[:3]) < 0.02
+    assert np.linalg.norm(res.params[3:] - pair.params[3:]) < 0.5

@@ -23,7 +23,17 @@ black. This module finds the bone surface on such frames:
    segmentation using dynamic programming", IEEE Ultrasonics Symp. 2007, and
    A. Karamalis et al.'s confidence along the beam, Med. Image Anal. 2012);
    the first ``skin_mm`` below the top of the field are left out (skin), and
-   so are the last ``min_shadow_mm`` (no room to see a shadow);
+   so are the last ``min_shadow_mm`` (no room to see a shadow). Only an
+   intensity maximum along the beam (within ``ridge_mm``) scores: the lower
+   flank of the bright band under the skin also has "nothing brighter below"
+   and, in frames that do not reach the bone, it was taken for bone. And
+   "nothing as bright below" tells bone from fascia only when the beam is
+   seen well past the next muscle layer: ``min_shadow_mm`` is 10 mm, so in
+   the L14 frames cut at 20 mm (muscle and fascia only) the deepest fascia
+   no longer passes for bone with the image's end as its "shadow", and a
+   frame cut through the bone or less than 10 mm below it is refused, not
+   guessed (that recording's shadow is barely darker than the tissue beside
+   it, so no darkness test alone separates the two);
 3. *path* per frame: the row in each column maximising the summed score
    less a threshold, with a cost per row the path jumps between neighbouring
    columns and a cost to start a run (dynamic programming over the columns,
@@ -66,7 +76,8 @@ class EchoSettings:
     smooth_mm: float = 0.25         # Gaussian blur before scoring
     gap_mm: float = 1.0             # echo tail skipped before the shadow starts
     skin_mm: float = 5.0            # no bone this close to the top of the field (skin, fat)
-    min_shadow_mm: float = 5.0      # nor this close to its bottom: a shadow must show below
+    min_shadow_mm: float = 10.0     # nor this close to its bottom: a shadow must show below,
+    #                                 deeper than the next muscle layer (fascia 5-15 mm apart)
     bright_percentile: float = 99.5  # the sweep's brightest echoes: e = 1
     threshold: float = 0.08         # score a path pixel must beat to count for the path
     slope: float = 2.5              # largest row change per column (the steepest surface seen)
@@ -75,12 +86,14 @@ class EchoSettings:
     weak_mm: float = 0.75           # a run is cut where it is this long below the threshold
     band_mm: float = 1.5            # continuity: width of the weight around the neighbours' path
     neighbours: int = 3             # frames on either side whose paths make that median
-    min_columns_mm: float = 8.0     # a frame's path must span this much to count as bone
-    min_confidence: float = 0.15    # median score along the path
+    min_columns_mm: float = 10.0    # a frame's path must span this much to count as bone
+    #                                 (L14: bone 19-25 mm; fascia, band under the skin < 8)
+    min_confidence: float = 0.12    # median score along the path (L14 bone: 0.15-0.18)
     min_run_frames: int = 3         # bone must show in this many consecutive frames
     min_found_fraction: float = 0.1  # ... and in this share of the sweep's frames
     refine_px: int = 2              # surface row: peak searched this far around the path
     shadow_weight: float = 0.5      # weight of "darker below than the tissue at that depth"
+    ridge_mm: float = 0.5           # an echo is the brightest pixel this far up and down the beam
 
     def __post_init__(self):
         if min(self.smooth_mm, self.gap_mm, self.band_mm, self.slope) <= 0:
@@ -176,6 +189,11 @@ def echo_score(image, pixel_mm: float, bright: float, settings: EchoSettings | N
         dark = np.zeros_like(s)
         dark[:-gap] = 1.0 - np.clip(rev_sum[gap:] / np.maximum(rev_tis[gap:], 1e-3), 0.0, 1.0)
         score *= (1.0 - st.shadow_weight) + st.shadow_weight * dark
+    if st.ridge_mm > 0:
+        # an echo is an intensity maximum along the beam: the pixels on the flank of a brighter
+        # band above (the skin's, whose lower edge has "nothing brighter below" too) are none
+        r = max(1, int(round(st.ridge_mm / pixel_mm)))
+        score *= s >= cv2.dilate(s, np.ones((2 * r + 1, 1), np.uint8))
     score[: int(round(st.skin_mm / pixel_mm))] = 0.0
     score[max(0, rows - max(gap, int(round(st.min_shadow_mm / pixel_mm)))):] = 0.0  # no shadow
     return score.astype(np.float32)

@@ -44,12 +44,24 @@ def test_best_path_keeps_the_longest_echo_and_leaves_the_rest_off():
 
 
 def test_a_fascia_line_over_bone_scores_below_the_bone_echo():
-    img = np.full((80, 40), 30.0, np.float32)
+    img = np.full((100, 40), 30.0, np.float32)   # 25 mm: 12 mm of shadow to judge
     img[20:22] = 200.0                           # fascia: bright, tissue and bone below
     img[50:52] = 200.0                           # bone echo
     img[53:] = 4.0                               # its shadow
     s = echo_score(img, 0.25, 200.0)
     assert s[50:52].max() > 0.5 and s[19:23].max() < 0.05
+
+
+
+def test_the_flank_below_a_bright_band_is_no_echo():
+    """Under the skin, a bright band fading into dim muscle has "nothing brighter below" on its
+    lower flank too; only an intensity maximum along the beam is an echo."""
+    v = np.arange(120, dtype=np.float32)[:, None]
+    img = np.repeat(np.where(v < 28, 200.0, 20.0 + 180.0 * np.exp(-(v - 28) / 6.0)), 40, axis=1)
+    img[:20] = 30.0                              # the band: rows 20-27, then its flank
+    flank = slice(30, 40)                        # 7.5-10 mm: past skin_mm, bright, dim below
+    assert echo_score(img, 0.25, 200.0, EchoSettings(ridge_mm=0))[flank].max() > 0.1
+    assert echo_score(img, 0.25, 200.0)[flank].max() == 0.0
 
 
 def test_bone_found_in_every_fascia_frame_on_the_true_surface(fascia):
@@ -117,3 +129,23 @@ def test_real_l14_sweep_bone_found_and_mesh_on_the_echo_ridge(shared_data):
     ridge = ridge_distances(res, seq.frames)
     assert ridge["median_mm"] < 0.3 and ridge["p95_mm"] < 0.8
     assert ridge["points"] > 19 * 40
+
+
+@pytest.mark.realdata
+def test_real_l14_frames_cut_above_the_bone_are_refused_naming_the_frames_tried(shared_data,
+                                                                               tmp_path, capsys):
+    """The L14 frames cut at 20 mm depth hold skin, muscle and fascia, not the bone (~22 mm):
+    the bright band under the skin and the deepest fascia must not be taken for bone."""
+    from calib.io import read_sequence
+
+    folder = shared_data / "plus-bone-l14"
+    seq = read_sequence(folder / "BoneUltrasound_L14.igs.mha")
+    muscle = subsequence(seq, np.arange(len(seq)))
+    muscle.frames = np.ascontiguousarray(seq.frames[:, :236])       # 236 × 0.085 mm = 20 mm
+    write_sequence(tmp_path / "muscle.igs.mha", muscle)
+    rc = main(["reconstruct", "femur", "--sequence", str(tmp_path / "muscle.igs.mha"),
+               "--image-to-probe", str(folder / "BoneUltrasound_L14_config.xml"),
+               "--reference", "Reference", "--out", str(tmp_path / "bone.stl")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and len(err) == 1 and "no bone surface found" in err[0]
+    assert "of the 21 frames tried" in err[0] and not (tmp_path / "bone.stl").exists()

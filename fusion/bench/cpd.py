@@ -69,8 +69,15 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
                    "pairs (two tree generators x 30/50/70 %% overlap, ours and pycpd) (paper)")
     p.add_argument("--cases", type=int, help="partial protocol: cases per row (20; --quick 3)")
     p.add_argument("--peer-cases", type=int,
-                   help="partial protocol: pycpd on the first N cases of each row only (all; "
-                   "--quick 1)")
+                   help="partial protocol: the peers on the first N cases of each row only "
+                   "(all; --quick 1)")
+    p.add_argument("--methods", help="partial protocol: comma-separated methods (default: "
+                   "partial, torch and every peer: pycpd, probreg-cpd, probreg-filterreg, "
+                   "probreg-bcpd, open3d-icp, open3d-icp-plane, cpd-pytorch)")
+    p.add_argument("--first-case", type=int, default=0,
+                   help="partial protocol: first case index, to split a run (0)")
+    p.add_argument("--generators", default="abdomen,coral",
+                   help="partial protocol: tree generators (abdomen,coral)")
     p.add_argument("--out", help="JSON file or folder for the results")
     p.set_defaults(func=_run)
 
@@ -90,9 +97,20 @@ def _run(args: argparse.Namespace) -> int:
         peers = args.peer_cases if args.peer_cases is not None else (1 if args.quick else None)
         if peers is not None and peers < 0:
             raise ValueError(f"--peer-cases: expected a non-negative integer, got {peers}")
-        rows, settings = run_partial_benchmark(cases=cases, seed=args.seed, threads=args.threads,
-                                               peer_cases=peers)
+        methods = None
+        if args.methods:
+            methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+        rows, settings, confidence = run_partial_benchmark(
+            cases=cases, seed=args.seed, threads=args.threads, peer_cases=peers,
+            methods=methods, first_case=args.first_case,
+            generators=tuple(g.strip() for g in args.generators.split(",") if g.strip()))
         report("cpd-partial", rows, args.out, settings)
+        print()
+        out = None if args.out is None else (
+            Path(args.out).with_name(Path(args.out).stem + "-confidence.json")
+            if Path(args.out).suffix == ".json" else args.out)
+        report("cpd-partial-confidence", confidence, out,
+               {"wrong": settings["wrong"], "check": "fusion.cpd.partial.assess"})
         return 0
     holds = tuple(parse_numbers(args.breath_holds, "--breath-holds").tolist())
     rows, settings = run_cpd_benchmark(quick=args.quick, points=args.points, large=args.large,

@@ -9,16 +9,23 @@ the CT with rigid CPD (Myronenko & Song, IEEE TPAMI 32(12), 2010):
 - :mod:`.pycpd_adapter` — ``pycpd.RigidRegistration`` behind the same
   interface, as the reference (pycpd is imported only when used);
 - :mod:`.registration` — :func:`rigid_cpd` (multi-start, coarse to fine,
-  :class:`CPDResult`) and :func:`cpd_log_likelihood`.
+  :class:`CPDResult`) and :func:`cpd_log_likelihood`;
+- :mod:`.partial` — :func:`register_partial` for sets that overlap only
+  partly (issue 16: σ from the start's uncertainty, a floor at the point
+  spacing) and :func:`assess`, the confidence of a result.
 """
 
 from fusion.cpd.engine import CPDProgress, default_threads, select_device
+from fusion.cpd.partial import Confidence, assess, register_partial
 from fusion.cpd.registration import CPDResult, cpd_log_likelihood, rigid_cpd
 from fusion.cpd.starts import initial_starts
 
 __all__ = [
     "CPDProgress",
     "CPDResult",
+    "Confidence",
+    "assess",
+    "register_partial",
     "rigid_cpd",
     "cpd_log_likelihood",
     "initial_starts",

@@ -53,6 +53,7 @@ _SMALL_PAIRS = 2_000_000   # below this many pairs one CPU thread is faster
 _EXP_FLOOR = -700.0
 _CPU_CHUNK_BYTES = 2 << 20  # kernel chunk per CPU thread (about one core's L2 cache)
 _SPARSE_FRACTION = 0.5      # block-pair density below which the truncated E-step pays
+W_RANGE = (0.01, 0.95)      # bounds of an estimated outlier weight
 
 
 @dataclass
@@ -310,7 +311,13 @@ class _Engine:
         return total / (3.0 * self.m * self.n)
 
     def run(self, r, t, s, sigma2, scale, max_iterations, tolerance, callback, stage,
-            sigma2_floor: float = 0.0):
+            sigma2_floor: float = 0.0, estimate_w: bool = False):
+        """EM from (r, t, s, σ²); with ``estimate_w`` the outlier weight is an EM parameter too.
+
+        Its M-step is ``w = 1 − N_P / N`` (the posterior mass of the outlier
+        class), kept in [:data:`W_RANGE`]; like the other updates it cannot
+        lower the likelihood.
+        """
         prev = None
         converged = False
         tiny = 1e-12 * max(float((self.x - self.x.mean(0)).pow(2).sum(1).max()), 1e-12)
@@ -332,4 +339,7 @@ class _Engine:
             prev = ll
             r, t, s, sigma2 = self.m_step(acc, s, scale)
             sigma2 = max(sigma2, floor)
+            if estimate_w:
+                n_p = float(acc["m4"][:, 0].sum())
+                self.w = min(max(1.0 - n_p / self.n, W_RANGE[0]), W_RANGE[1])
         return r, t, s, sigma2, its, ll, converged

@@ -36,7 +36,8 @@ class CPDResult:
     ``log_likelihood`` is that of the fixed points under the final mixture;
     ``objective`` is its negative. ``start`` names the start that won and
     ``starts`` lists every start tried with its log-likelihood on the
-    subsets; ``stages`` the EM runs (subset sizes, iterations, seconds).
+    subsets; ``stages`` the EM runs (subset sizes, iterations, seconds);
+    ``confidence`` whether to trust it (:func:`fusion.cpd.partial.assess`).
     """
 
     fixed_from_moving: np.ndarray
@@ -56,6 +57,7 @@ class CPDResult:
     start: str
     starts: list[dict] = field(default_factory=list)
     stages: list[dict] = field(default_factory=list)
+    confidence: dict | None = None  # from fusion.cpd.partial.assess (method "partial")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -124,7 +126,7 @@ def rigid_cpd(fixed, moving, *, scale: bool = False, w: float = 0.1, method: str
               min_sigma_fraction: float = 0.25, start_points: int = 400,
               level_points: int = 5000, threads: int | None = None,
               callback: Callable[[CPDProgress], None] | None = None,
-              seed: int | np.random.Generator = 0) -> CPDResult:
+              seed: int | np.random.Generator = 0, estimate_w: bool = False) -> CPDResult:
     """Register ``moving`` (M, 3) onto ``fixed`` (N, 3) by rigid CPD; returns ``fixed_from_moving``.
 
     Parameters
@@ -195,6 +197,7 @@ def rigid_cpd(fixed, moving, *, scale: bool = False, w: float = 0.1, method: str
     centred = [(name, to_c @ m @ from_c) for name, m in candidates]
 
     cache: dict = {}
+    w_final = [float(w)]
 
     def prepared(a, b):
         """The engine and σ² floor of one pair of sets, built once (the starts share theirs)."""
@@ -220,7 +223,11 @@ def rigid_cpd(fixed, moving, *, scale: bool = False, w: float = 0.1, method: str
             return r2, t2, s_out, s2_out, n_it, ll, conv
         with _compute_settings(len(a) * len(b), dev, threads):
             s2 = eng.initial_sigma2(r, t, s) if s2 is None else s2
-            return eng.run(r, t, s, max(s2, floor), scale, its, tol, callback, stage, floor)
+            eng.w = w  # an estimated weight restarts from the given one on every run
+            out = eng.run(r, t, s, max(s2, floor), scale, its, tol, callback, stage, floor,
+                          estimate_w=estimate_w)
+            w_final[0] = eng.w
+            return out
 
     stages: list[dict] = []
     start_rows: list[dict] = []
@@ -264,7 +271,8 @@ def rigid_cpd(fixed, moving, *, scale: bool = False, w: float = 0.1, method: str
     return CPDResult(
         fixed_from_moving=fixed_from_moving, scale=float(s_final), sigma2=float(s2),
         iterations=int(total_its), seconds=time.perf_counter() - t0, method=method,
-        converged=bool(converged), log_likelihood=float(ll), objective=float(-ll), w=float(w),
+        converged=bool(converged), log_likelihood=float(ll), objective=float(-ll),
+        w=float(w_final[0]),
         n_fixed=len(x), n_moving=len(y), device=str(dev) if method == "torch" else "cpu",
         dtype=str(dt).replace("torch.", "") if method == "torch" else "float64",
         start=winner, starts=start_rows, stages=stages)

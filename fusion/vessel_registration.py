@@ -66,22 +66,38 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
                      us_mask: sitk.Image | None = None, points: int = 5000, w: float = 0.1,
                      method: str = "torch", init=None, seed: int = 0, device="auto",
                      callback=None, ct_liver_mask: sitk.Image | None = None,
+                     segmenter: str = "vesselness", models: dict | None = None,
                      **cpd_options) -> VesselRegistration:
     """Segment (unless masks are given), sample ``points`` per surface, and run rigid CPD.
 
+    ``segmenter``: ``"vesselness"`` (:mod:`fusion.vessels`) or ``"unet"``
+    (:mod:`fusion.unet`, with ``models["ct"]`` / ``models["us"]`` or the
+    bundled models).
+
     ``init`` is an optional start ``us3d_from_ct``; without it the robust
-    multi-start of :func:`fusion.cpd.rigid_cpd` runs.
+    multi-start of :func:`fusion.cpd.rigid_cpd` runs (its starts align the
+    centroids). ``method``: ``"torch"`` (plain CPD), ``"pycpd"`` or
+    ``"partial"`` (:func:`fusion.cpd.partial.register_partial`: for partly
+    overlapping sets, with a confidence in ``cpd.confidence``).
     """
     times = {}
     t = time.perf_counter()
-    if ct_mask is None:
+    if segmenter not in ("vesselness", "unet"):
+        raise ValueError(f"segmenter: expected vesselness or unet, got {segmenter!r}")
+    if ct_mask is None and segmenter == "unet":
+        ct_mask = _unet_mask(ct, "ct", models, device, ct_liver_mask)
+        ct_source = "segmented (U-Net)"
+    elif ct_mask is None:
         ct_mask = segment_ct_vessels(ct, liver_mask=ct_liver_mask).mask
         ct_source = "segmented (vesselness + contrast threshold)"
     else:
         ct_source = "given"
     times["ct_segmentation"] = time.perf_counter() - t
     t = time.perf_counter()
-    if us_mask is None:
+    if us_mask is None and segmenter == "unet":
+        us_mask = _unet_mask(us3d, "us", models, device)
+        us_source = "segmented (U-Net)"
+    elif us_mask is None:
         us_mask = segment_us_vessels(us3d).mask
         us_source = "segmented (dark vesselness + local threshold)"
     else:
@@ -93,8 +109,25 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
     us_pts = vessel_points(us_mask, points, rng, name="US vessel mask")
     times["points"] = time.perf_counter() - t
     t = time.perf_counter()
-    result = rigid_cpd(us_pts, ct_pts, w=w, method=method, init=init, seed=rng, device=device,
-                       callback=callback, **cpd_options)
+    if method == "partial":  # issue 16: no sliding on partly overlapping sets, a confidence
+        from fusion.cpd.partial import register_partial
+
+        result = register_partial(us_pts, ct_pts, init, w=w, seed=rng, device=device,
+                                  callback=callback, **cpd_options)
+    else:
+        result = rigid_cpd(us_pts, ct_pts, w=w, method=method, init=init, seed=rng,
+                           device=device, callback=callback, **cpd_options)
     times["cpd"] = time.perf_counter() - t
     return VesselRegistration(result.fixed_from_moving, result, ct_pts, us_pts, ct_mask,
                               us_mask, ct_source, us_source, times)
+
+
+def _unet_mask(image: sitk.Image, modality: str, models: dict | None, device,
+               region: sitk.Image | None = None) -> sitk.Image:
+    """The U-Net's vessel mask (``models[modality]`` or the bundled model), inside ``region``
+    (default: :func:`fusion.unet.infer.search_region`, a CT's liver)."""
+    from fusion.unet import bundled_model, segment_vessels
+
+    model = (models or {}).get(modality) or bundled_model(modality)
+    return segment_vessels(image, model, modality, device, progress=False,
+                           region="auto" if region is None else region).mask

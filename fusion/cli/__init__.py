@@ -14,11 +14,13 @@ import argparse
 from fusion.bench import cpd as cpd_bench
 from fusion.bench import prepare as prepare_bench
 from fusion.bench import reconstruction as reconstruction_bench
+from fusion.bench import segmentation as segmentation_bench
 from fusion.bench import service as service_bench
 from fusion.bench import slices as slice_bench
-from fusion.cli import phantoms, reconstruct, service, slices, vessels
+from fusion.cli import phantoms, reconstruct, segment, service, slices, vessels
 
-BENCHMARKS = (service_bench, reconstruction_bench, cpd_bench, slice_bench, prepare_bench)
+BENCHMARKS = (service_bench, reconstruction_bench, cpd_bench, slice_bench, prepare_bench,
+              segmentation_bench)
 
 
 def _group(sub, name: str, help_text: str, adders) -> None:
@@ -39,6 +41,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
            [reconstruct.add_reconstruct_commands])
     _group(sub, "session", "assemble and check registration-service sessions",
            [service.add_session_commands])
+    _group(sub, "segment", "segment volumes (vessels of a CT or 3D US)",
+           [segment.add_segment_commands])
+    _group(sub, "train", "train the learned segmentations on the digital phantoms",
+           [segment.add_train_commands])
     service.add_serve_command(sub)
 
 

@@ -17,6 +17,16 @@ from pathlib import Path
 __all__ = ["add_register_commands"]
 
 
+METHODS = ("partial", "torch", "pycpd")
+METHOD_HELP = ("partial (default): rigid CPD for partly overlapping sets (issue 16): from the "
+               "start, sigma from 10 mm down to 0.85 x the fixed points' spacing, and a "
+               "confidence check from 4 perturbed starts; torch: plain rigid CPD (sigma from "
+               "the mean pair distance); pycpd: the reference")
+
+CHECKS_HELP = ("--method partial: check runs from perturbed starts (10 degrees / 10 mm) for "
+               "the confidence (4; 0: none)")
+
+
 def add_register_commands(sub: argparse._SubParsersAction) -> None:
     v = sub.add_parser(
         "vessels", help="3D US to CT by their vessels (segmentation, surface points, rigid CPD)",
@@ -28,11 +38,18 @@ def add_register_commands(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--ct-mask", help="CT vessel mask on the CT grid (instead of segmenting)")
     v.add_argument("--us-mask", help="US vessel mask on the US grid (instead of segmenting)")
     v.add_argument("--ct-liver-mask", help="CT liver mask to search for vessels in")
+    v.add_argument("--segmenter", choices=("vesselness", "unet"), default="vesselness",
+                   help="vessel segmentation without a mask: vesselness filter (default) or U-Net")
+    v.add_argument("--ct-model", help="--segmenter unet: CT model file (default: bundled)")
+    v.add_argument("--us-model", help="--segmenter unet: US model file (default: bundled)")
     v.add_argument("--points", type=int, default=5000, help="points per surface (5000)")
     v.add_argument("--w", type=float, default=0.1, help="CPD outlier weight (0.1)")
-    v.add_argument("--method", choices=("torch", "pycpd"), default="torch")
-    v.add_argument("--init", help="start transform us3d_from_ct (.json, .tfm, .txt); "
-                   "default: the robust multi-start")
+    v.add_argument("--method", choices=METHODS, default="partial", help=METHOD_HELP)
+    v.add_argument("--checks", type=int, default=4, help=CHECKS_HELP)
+    v.add_argument("--init", help="start transform us3d_from_ct (.json, .tfm, .txt). Without "
+                   "it the robust multi-start runs: 48 rotations with the centroids of the two "
+                   "point sets aligned, which is wrong for sets that overlap only partly (the "
+                   "output says so); give a start for those")
     v.add_argument("--ct-reference-mask", help="a reference CT vessel mask: report Dice")
     v.add_argument("--us-reference-mask", help="a reference US vessel mask: report Dice")
     v.add_argument("--ct-landmarks", help="CT landmarks (.mrk.json or point file) to score TRE")
@@ -50,12 +67,18 @@ def add_register_commands(sub: argparse._SubParsersAction) -> None:
         "files: whitespace or comma separated x y z text, CSV, Slicer .mrk.json, VTK/PLY/STL.")
     p.add_argument("--fixed", required=True, help="fixed (target) points")
     p.add_argument("--moving", required=True, help="moving points, mapped onto the fixed ones")
-    p.add_argument("--method", choices=("torch", "pycpd"), default="torch")
+    p.add_argument("--method", choices=METHODS, default="partial", help=METHOD_HELP)
+    p.add_argument("--checks", type=int, default=4, help=CHECKS_HELP)
     p.add_argument("--scale", action="store_true", help="also estimate an isotropic scale")
     p.add_argument("--w", type=float, default=0.1, help="outlier weight in [0, 1) (0.1)")
     p.add_argument("--init", help="start transform fixed_from_moving (.json, .tfm, .txt)")
     p.add_argument("--starts", default="auto", choices=("auto", "centroid", "axes", "robust"),
-                   help="start search (auto: --init if given, else robust)")
+                   help="start search when there is no --init (auto: --init if given, else "
+                   "robust). centroid: the centroids aligned, no rotation; axes: plus the 4 "
+                   "principal-axes alignments; robust: plus 24 cube rotations in that frame "
+                   "and 23 of the identity (48 starts, compared on 400-point subsets). All "
+                   "align the centroids, which is wrong for sets that overlap only partly (the "
+                   "output says so): give --init for those")
     p.add_argument("--max-iterations", type=int, default=200)
     p.add_argument("--tolerance", type=float, default=1e-8,
                    help="stop when the log-likelihood changes by less than this, relatively")
@@ -131,12 +154,17 @@ def _register_vessels(args: argparse.Namespace) -> int:
             init = read_transform(args.init)
     if args.points < 3:
         raise ValueError(f"--points: need at least 3 points per surface, got {args.points}")
+    if args.checks < 0:
+        raise ValueError(f"--checks: expected a non-negative integer, got {args.checks}")
+    models = _unet_models(args)
     from calib.progress import heartbeat
 
     with heartbeat("register vessels"):  # segmentation, surface points and CPD: a line every 5 s
         reg = register_vessels(ct, us, ct_mask, us_mask, points=args.points, w=args.w,
                                method=args.method, init=init, seed=args.seed,
-                               device=args.device, ct_liver_mask=liver)
+                               device=args.device, ct_liver_mask=liver,
+                               segmenter=args.segmenter, models=models,
+                               **({"checks": args.checks} if args.method == "partial" else {}))
     summary = reg.summary()
     summary["ct"] = str(args.ct)
     summary["us3d"] = str(args.us3d)
@@ -163,11 +191,47 @@ def _register_vessels(args: argparse.Namespace) -> int:
     print(f"us3d_from_ct from {len(reg.ct_points)} CT and {len(reg.us_points)} US vessel points: "
           f"{c.iterations} iterations, sigma2 {c.sigma2:.3g} mm², start {c.start}, "
           f"{sum(reg.seconds.values()):.1f} s")
+    _say_confidence(c, init is None)
     if "landmark_tre_mm" in summary:
         t = summary["landmark_tre_mm"]
         print(f"landmark TRE mean {t['mean']:.2f} mm, max {t['max']:.2f} mm")
     print(f"wrote {args.out}")
     return 0
+
+
+def _unet_models(args: argparse.Namespace) -> dict:
+    """The U-Net models that ``--ct-model`` / ``--us-model`` name, checked before any work."""
+    from calib.io import about_flag
+
+    models = {}
+    for modality in ("ct", "us"):
+        path = getattr(args, f"{modality}_model")
+        if path and args.segmenter != "unet":
+            raise ValueError(f"--{modality}-model: only with --segmenter unet")
+        if path:
+            from fusion.unet import load_model
+
+            with about_flag(f"--{modality}-model"):
+                models[modality] = load_model(path)
+                models[modality].check_modality(modality)
+    return models
+
+
+def _say_confidence(result, no_start: bool) -> None:
+    """The confidence line (method partial) and the warning about centroid-aligned starts."""
+    conf = result.confidence
+    if no_start:
+        print("note: no start given: the multi-start aligned the centroids of the two point "
+              "sets, which is wrong for sets that overlap only partly (give --init)",
+              file=sys.stderr)
+    if conf is None:
+        return
+    if conf["trustworthy"]:
+        print(f"confidence: trustworthy (check runs agree within {conf['check_spread_deg']:.1f}° "
+              f"/ {conf['check_spread_mm']:.1f} mm, {conf['inlier_fraction']:.0%} of the moving "
+              f"points on the fixed surface)")
+    else:
+        print("confidence: DOUBTFUL: " + "; ".join(conf["reasons"]))
 
 
 def _register_points(args: argparse.Namespace) -> int:
@@ -186,10 +250,21 @@ def _register_points(args: argparse.Namespace) -> int:
     if args.init:
         with about_flag("--init"):
             init = read_transform(args.init)
-    result = rigid_cpd(fixed, moving, scale=args.scale, w=args.w, method=args.method,
-                       init=init, starts=args.starts, max_iterations=args.max_iterations,
-                       tolerance=args.tolerance, device=args.device, seed=args.seed,
-                       callback=_progress(args.quiet))
+    if args.method == "partial":
+        if args.scale:
+            raise ValueError("--scale: not with --method partial (rigid); use --method torch")
+        from fusion.cpd.partial import register_partial
+
+        result = register_partial(fixed, moving, init, w=args.w, starts=args.starts,
+                                  checks=args.checks,
+                                  max_iterations=args.max_iterations, tolerance=args.tolerance,
+                                  device=args.device, seed=args.seed,
+                                  callback=_progress(args.quiet))
+    else:
+        result = rigid_cpd(fixed, moving, scale=args.scale, w=args.w, method=args.method,
+                           init=init, starts=args.starts, max_iterations=args.max_iterations,
+                           tolerance=args.tolerance, device=args.device, seed=args.seed,
+                           callback=_progress(args.quiet))
     doc = result.to_dict()
     doc["fixed"] = str(args.fixed)
     doc["moving"] = str(args.moving)
@@ -204,5 +279,6 @@ def _register_points(args: argparse.Namespace) -> int:
     print(f"fixed_from_moving by {result.method} CPD: {result.iterations} iterations, "
           f"sigma2 {result.sigma2:.4g} mm², scale {result.scale:.6g}, start {result.start}, "
           f"{result.seconds:.2f} s{'' if result.converged else ' (not converged)'}")
+    _say_confidence(result, init is None)
     print(f"wrote {args.out}")
     return 0

@@ -406,7 +406,7 @@ def _grid_chunks(level: VolumeLevel, params, points):
         stop = min(start + per_call, len(maps))
         m = torch.from_numpy(maps[start:stop].astype(np.float32)).to(dev)
         grid = torch.einsum("pk,bik->bpi", q, m)  # (b, P, 3) as (x, y, z) normalised
-        inside = (grid.abs() <= 1.0 + 1e-6).all(dim=2)
+        inside = grid.abs().amax(dim=2) <= 1.0 + 1e-6  # all three within [-1, 1]
         yield slice(start, stop), grid, inside
 
 

@@ -4,7 +4,8 @@
   parameters with ``k`` labels each, tables of eq. 5, the labelling of eq. 6
   found exactly by :func:`minimise_pairwise` (all k⁶ labellings instead of
   Fast-PD), the slices the tables share sampled once (:func:`slice_plan`);
-- :func:`refine_level`: Levenberg–Marquardt steps on the level's similarity;
+- :func:`refine_level`: Levenberg–Marquardt steps on the level's similarity
+  (:func:`refine_many`: several hypotheses in lockstep, their slices sampled together);
 - :func:`global_level`: the ``fast`` preset's screen of the prior box by
   Sobol points, the best few refined into hypotheses;
 - :class:`_Problem`: a level's cost of the search variables, which rotate
@@ -38,6 +39,7 @@ __all__ = [
     "mrf_level",
     "global_level",
     "refine_level",
+    "refine_many",
 ]
 
 EDGES: tuple[tuple[int, int], ...] = tuple(itertools.combinations(range(6), 2))
@@ -281,7 +283,7 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
     seeds += [(cand[i], float(costs[i])) for i in order]
     if not seeds:  # nothing in the box overlaps the volume enough: keep the start
         return [(np.asarray(z, dtype=np.float64).copy(), cost)], len(cand), 0
-    refined = [refine_level(problem, z_i, c_i, level.refine_iterations) for z_i, c_i in seeds]
+    refined = refine_many(problem, seeds, level.refine_iterations)
     hypotheses = sorted(((z_r, c_r) for z_r, c_r, _ in refined), key=lambda h: h[1])
     return hypotheses, len(cand), sum(n for _, _, n in refined)
 
@@ -294,65 +296,105 @@ def refine_level(problem: _Problem, para, cost, iterations: int) -> tuple[np.nda
     residual is ``2P(1 − NCC)``). Every step is checked against the true cost
     and only kept when it lowers it, as Algorithm 1 accepts labellings.
     """
-    para = np.asarray(para, dtype=np.float64).copy()
+    return refine_many(problem, [(para, cost)], iterations)[0]
+
+
+def refine_many(problem: _Problem, seeds, iterations: int) -> list[tuple[np.ndarray, float, int]]:
+    """:func:`refine_level` on each ``(para, cost)`` of ``seeds``, the hypotheses in lockstep.
+
+    Each hypothesis takes the same steps as alone; the slices of all of them
+    are sampled together, one batch for the probes and one for the trial
+    steps per iteration, instead of two small batches per hypothesis.
+    """
+    paras = [np.asarray(p, dtype=np.float64).copy() for p, _ in seeds]
+    costs = [float(c) for _, c in seeds]
+    mus = [1e-3] * len(seeds)
+    steps = [0] * len(seeds)
+    active = list(range(len(seeds)))
     voxel = min(problem.volume.spacing)
     h_t = 0.5 * voxel
-    mu = 1e-3
-    n = 0
+    # Rotation steps that move the pixels by about h_t around the pivot.
+    arm = math.sqrt(float(np.mean(np.sum((problem.points - problem.centre[:2]) ** 2,
+                                         axis=1)))) + voxel
+    h = np.array([h_t / arm] * 3 + [h_t] * 3)
+    offsets = np.zeros((13, 6))
+    for i in range(6):
+        offsets[1 + 2 * i, i] = h[i]
+        offsets[2 + 2 * i, i] = -h[i]
+    target_cache: dict = {}
     for step_count in range(1, iterations + 1):
-        n = step_count
-        # Rotation steps that move the pixels by about h_t around the pivot.
-        arm = math.sqrt(float(np.mean(np.sum((problem.points - problem.centre[:2]) ** 2,
-                                             axis=1)))) + voxel
-        h = np.array([h_t / arm] * 3 + [h_t] * 3)
-        probe = np.repeat(para[None], 13, axis=0)
-        for i in range(6):
-            probe[1 + 2 * i, i] += h[i]
-            probe[2 + 2 * i, i] -= h[i]
+        if not active:
+            break
+        for j in active:
+            steps[j] = step_count
+        probe = np.concatenate([paras[j][None] + offsets for j in active])
         values, inside = slicing.sample_slices(problem.volume, problem.params(probe),
                                                problem.points)
-        if problem.similarity == "lncc":  # whole patches, each standardised
-            k = local_ncc.PATCH
-            whole = inside.reshape(len(inside), -1, k).all(axis=(0, 2))
-            if whole.sum() < max(2, problem.min_overlap * len(whole)):
-                break
-            s, _ = local_ncc.standardise_patches(
-                values.reshape(len(values), -1, k)[:, whole].astype(np.float64))
-            target, t_var = local_ncc.standardise_patches(
-                problem.target.reshape(-1, k)[whole].astype(np.float64))
-            s = (s * (t_var > 1e-6)[None, :, None]).reshape(len(s), -1)
-            target = (target * (t_var > 1e-6)[:, None]).reshape(-1)
-        else:
-            mask = inside.all(axis=0)
-            if mask.sum() < max(16, problem.min_overlap * len(problem.points)):
-                break
-            s = values[:, mask].astype(np.float64)
-            target = problem.target[mask].astype(np.float64)
+        stepping, trial_rows = [], []
+        for a, j in enumerate(active):
+            trials = _lm_trials(problem, paras[j], values[13 * a:13 * a + 13],
+                                inside[13 * a:13 * a + 13], h, mus[j], target_cache)
+            if trials is not None:
+                stepping.append((j, trials))
+                trial_rows += [p for _, p in trials]
+        if not stepping:
+            break
+        trial_costs = problem.costs(np.array(trial_rows))[0].reshape(len(stepping), -1)
+        still = []
+        for (j, trials), tc in zip(stepping, trial_costs, strict=True):
+            best = int(np.argmin(tc))
+            if tc[best] < costs[j]:
+                step_norm = np.abs(trials[best][1] - paras[j]) / h
+                paras[j], costs[j], mus[j] = trials[best][1], float(tc[best]), trials[best][0]
+                if step_norm.max() < 0.05:
+                    continue
+            else:
+                mus[j] *= 1000.0
+                if mus[j] > 1e6:
+                    continue
+            still.append(j)
+        active = still
+    return [(paras[j], costs[j], steps[j]) for j in range(len(seeds))]
+
+
+def _standard_target(problem: _Problem, key: bytes, select, cache: dict):
+    """The image's values at the pixels ``select`` picks (standardised for NCC), cached by mask."""
+    if key not in cache:
+        target = problem.target[select].astype(np.float64)
+        if problem.similarity == "ncc":
+            target = (target - target.mean()) / max(float(target.std()), 1e-12)
+        cache[key] = target
+    return cache[key]
+
+
+def _lm_trials(problem: _Problem, para, values, inside, h, mu, cache: dict):
+    """The trial steps ``[(μ, para)]`` of one LM iteration from its 13 probe slices (None: stop)."""
+    if problem.similarity == "lncc":  # whole patches, each standardised
+        k = local_ncc.PATCH
+        whole = inside.reshape(len(inside), -1, k).all(axis=(0, 2))
+        if whole.sum() < max(2, problem.min_overlap * len(whole)):
+            return None
+        s, _ = local_ncc.standardise_patches(
+            values.reshape(len(values), -1, k)[:, whole].astype(np.float64))
+        target, t_var = local_ncc.standardise_patches(
+            problem.target.reshape(-1, k)[whole].astype(np.float64))
+        s = (s * (t_var > 1e-6)[None, :, None]).reshape(len(s), -1)
+        target = (target * (t_var > 1e-6)[:, None]).reshape(-1)
+    else:
+        mask = inside.all(axis=0)
+        if mask.sum() < max(16, problem.min_overlap * len(problem.points)):
+            return None
+        s = values[:, mask].astype(np.float64)
+        target = _standard_target(problem, np.packbits(mask).tobytes(), mask, cache)
         if problem.similarity == "ncc":
             s = (s - s.mean(axis=1, keepdims=True)) / np.maximum(s.std(axis=1, keepdims=True),
                                                                  1e-12)
-            target = (target - target.mean()) / max(float(target.std()), 1e-12)
-        r = s[0] - target
-        jac = np.stack([(s[1 + 2 * i] - s[2 + 2 * i]) / (2 * h[i]) for i in range(6)], axis=1)
-        jtj = jac.T @ jac
-        g = jac.T @ r
-        scale = np.sqrt(np.maximum(np.diag(jtj), 1e-30))
-        a = jtj / np.outer(scale, scale)
-        b = g / scale
-        trials = []
-        for m in (mu * 0.1, mu, mu * 10.0, mu * 100.0):
-            step = -np.linalg.solve(a + m * np.eye(6), b) / scale
-            trials.append((m, para + step))
-        cand = np.array([p for _, p in trials])
-        costs = problem.costs(cand)[0]
-        best = int(np.argmin(costs))
-        if costs[best] < cost:
-            step_norm = np.abs(cand[best] - para) / h
-            para, cost, mu = cand[best], float(costs[best]), trials[best][0]
-            if step_norm.max() < 0.05:
-                break
-        else:
-            mu *= 1000.0
-            if mu > 1e6:
-                break
-    return para, cost, n
+    r = s[0] - target
+    jac = np.stack([(s[1 + 2 * i] - s[2 + 2 * i]) / (2 * h[i]) for i in range(6)], axis=1)
+    jtj = jac.T @ jac
+    g = jac.T @ r
+    scale = np.sqrt(np.maximum(np.diag(jtj), 1e-30))
+    a = jtj / np.outer(scale, scale)
+    b = g / scale
+    return [(m, para - np.linalg.solve(a + m * np.eye(6), b) / scale)
+            for m in (mu * 0.1, mu, mu * 10.0, mu * 100.0)]

@@ -21,7 +21,7 @@ import SimpleITK as sitk
 from calib import transforms as tf
 from fusion import slicing
 from fusion.mrf import local_ncc
-from fusion.mrf.levels import _Problem, global_level, mrf_level, refine_level, search_frame
+from fusion.mrf.levels import _Problem, global_level, mrf_level, refine_many, search_frame
 from fusion.mrf.pyramid import build_pyramid
 from fusion.mrf.settings import DEFAULT_MAX_MOTION, SIMILARITIES, resolve_settings
 
@@ -261,18 +261,21 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
                 n_ref += steps
             prob.slices += scout.slices
         else:
-            for z in hypotheses:
-                cost = prob.cost(z)
-                # A pixel subset can fall short of the overlap where all did not.
-                if math.isfinite(cost):
-                    if lv.max_iterations > 0:
-                        z, cost, n = mrf_level(prob, z, cost, lv, settings.labels,
-                                               settings.shrink)
-                        n_mrf += n
-                    if lv.refine_iterations > 0:
-                        z, cost, n = refine_level(prob, z, cost, lv.refine_iterations)
-                        n_ref += n
-                found.append((z, cost))
+            found = list(zip(hypotheses, prob.costs(np.array(hypotheses))[0].tolist(),
+                             strict=True))
+            # A pixel subset can fall short of the overlap where all did not.
+            live = [i for i, (_, cost) in enumerate(found) if math.isfinite(cost)]
+            if lv.max_iterations > 0:
+                for i in live:
+                    z, cost, n = mrf_level(prob, *found[i], lv, settings.labels,
+                                           settings.shrink)
+                    found[i] = (z, cost)
+                    n_mrf += n
+            if lv.refine_iterations > 0 and live:
+                refined = refine_many(prob, [found[i] for i in live], lv.refine_iterations)
+                for i, (z, cost, n) in zip(live, refined, strict=True):
+                    found[i] = (z, cost)
+                    n_ref += n
         found.sort(key=lambda h: h[1])
         hypotheses = [z for z, _ in found[:lv.keep]]
         iterations.append(n_mrf)

@@ -178,6 +178,31 @@ def test_the_screen_runs_where_the_start_misses_the_volume(pair):
     assert np.all(np.isfinite(costs)) and costs == sorted(costs)
 
 
+def test_refining_hypotheses_together_takes_each_ones_own_steps(pair):
+    from fusion import slicing
+
+    level = slicing.volume_pyramid(pair.us3d, (2,), "cpu")[0]
+    pixels, sp, fan = slicing.check_image(pair.us2d, pair.spacing, pair.fan)
+    img = slicing.image_pyramid(pixels, sp, fan, (2,))[0]
+    idx = np.flatnonzero(img.mask.reshape(-1))[::3]
+    centre = np.append(img.points(idx).mean(axis=0), 0.0)
+    bound = np.array([0.3] * 3 + [10.0] * 3)
+    problem = _Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], "ncc",
+                       slicing.MIN_OVERLAP, pair.params - bound, pair.params + bound,
+                       centre, mrf.search_frame(pair.params, centre))
+    rng = np.random.default_rng(3)
+    seeds = [np.concatenate([pair.params[:3], np.zeros(3)])
+             + np.concatenate([rng.uniform(-0.05, 0.05, 3), rng.uniform(-2, 2, 3)])
+             for _ in range(3)]
+    seeds = [(z, problem.cost(z)) for z in seeds]
+    together = mrf.refine_many(problem, seeds, 4)
+    for (z, c), (z_all, c_all, n_all) in zip(seeds, together, strict=True):
+        z_one, c_one, n_one = mrf.refine_level(problem, z, c, 4)
+        assert n_all == n_one and c_all < c
+        np.testing.assert_allclose(z_all, z_one, rtol=0, atol=1e-9)
+        assert c_all == pytest.approx(c_one, abs=1e-12)
+
+
 def test_a_level_screens_or_runs_the_mrf_not_both(pair):
     both = mrf.SearchSettings("x", 5, 0.1, (mrf.LevelSettings(
         4, 0.1, 1.0, max_iterations=5, global_candidates=64),))

@@ -65,7 +65,7 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
                    "them (0,0.5,1,1.5,2)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     p.add_argument("--protocol", choices=("paper", "partial"), default="paper",
-                   help="paper: the rows above; partial: issue 16's partial-overlap vessel "
+                   help="paper: the rows above; partial: the partial-overlap vessel "
                    "pairs (two tree generators x 30/50/70 %% overlap, ours and pycpd) (paper)")
     p.add_argument("--cases", type=int, help="partial protocol: cases per row (20; --quick 3)")
     p.add_argument("--peer-cases", type=int,

@@ -187,7 +187,7 @@ def run_partial_benchmark(cases: int = 20, seed: int = 0, threads: int | None = 
     rows += [{"method": m, "note": f"skipped: {why}"} for m, why in missing.items() if why]
     s = np.array(start_errors)
     settings = {
-        "protocol": "partial (issue 16)", "cases per row": cases, "seed": seed,
+        "protocol": "partial overlap", "cases per row": cases, "seed": seed,
         "first case": first_case,
         "peer cases per row": cases if peer_cases is None else min(cases, peer_cases),
         "generators": {"abdomen": "digital abdomen CT vessel mask surface points (small size), "

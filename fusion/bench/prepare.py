@@ -189,7 +189,7 @@ def _bench(args: argparse.Namespace) -> int:
 def add_benchmarks(bench: argparse._SubParsersAction) -> None:
     """``usnav bench slice-prepare``."""
     p = bench.add_parser(
-        "slice-prepare", help="cost of the 3D US pyramid and of register slice (issue 21)",
+        "slice-prepare", help="cost of the 3D US pyramid and of register slice",
         description="The paper-size 3D US pyramid by SimpleITK and by prepare_volume, one "
         "thread and the default threads, and usnav register slice's wall time without the "
         "cache, on a first call and cached; goals 0.5 s, 3 s and 1.5 s.")

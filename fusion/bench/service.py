@@ -48,7 +48,8 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=3, help="phantom seed (3)")
     p.add_argument("--faults", action="store_true",
                    help="instead, the fault suite: fuzz, kill -9, concurrent clients and each "
-                   "attack of issue 19 (fusion.bench.service_faults); --quick: its short form")
+                   "attack the service has met (fusion.bench.service_faults); --quick: its short "
+                   "form")
     p.add_argument("--plus", action="store_true",
                    help="instead, frames from a stand-in PlusServer that restarts twice, taken "
                    "by `usnav serve --plus` (fusion.bench.service_plus): 60 s at --rate (quick: "

@@ -273,7 +273,7 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
                    help="3 pairs, 1 start, the small phantom, 1 paper-preset registration "
                    "(with --suite: few frames per case, 1 start per range)")
     p.add_argument("--suite", action="store_true",
-                   help="issue 21's suite: abdomen, real bone (PLUS L14), the independent "
+                   help="the evaluation suite: abdomen, real bone (PLUS L14), the independent "
                    "linear-probe generator at 3 geometries; a table per case beside "
                    "SimpleITK's registration framework")
     p.add_argument("--cases", help="with --suite: comma list of cases (all: abdomen,bone,"

@@ -18,7 +18,7 @@ __all__ = ["add_register_commands"]
 
 
 METHODS = ("partial", "torch", "pycpd")
-METHOD_HELP = ("partial (default): rigid CPD for partly overlapping sets (issue 16): from the "
+METHOD_HELP = ("partial (default): rigid CPD for partly overlapping sets: from the "
                "start, sigma from 10 mm down to 0.85 x the fixed points' spacing, and a "
                "confidence check from 4 perturbed starts; torch: plain rigid CPD (sigma from "
                "the mean pair distance); pycpd: the reference")

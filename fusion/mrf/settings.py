@@ -150,7 +150,9 @@ _SEARCHES = {  # labels k, shrink λ and the levels of each preset
                                       refine_iterations=10, keep=2),
                         LevelSettings(1, 0.1, 1.0, max_iterations=0, pixels=8000,
                                       refine_iterations=10, keep=2)),
-             "max_image_pixels": 80_000, "judge_pixels": 40_000,
+             # judged on every fan pixel: on the 45 §V-B registrations a 40,000-pixel
+             # subset lost 2 successes (76 % against 80 %) and saved no time
+             "max_image_pixels": 80_000, "judge_pixels": None,
              # the best across usnav bench slice-registration --suite (README)
              "similarity": "ncc"},
 }

@@ -26,6 +26,7 @@ import SimpleITK as sitk
 import torch
 
 from calib.io import FileFormatError, atomic_path
+from fusion.cpd.engine import select_device  # the same device rules as the CPD
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "MODALITIES", "VesselUNet", "default_meta",
            "build_network", "new_model", "save_model", "load_model", "check_volume",
@@ -73,20 +74,6 @@ def build_network(meta: dict) -> torch.nn.Module:
     return UNet(spatial_dims=3, in_channels=int(meta["in_channels"]),
                 out_channels=int(meta["out_channels"]), channels=tuple(meta["channels"]),
                 strides=tuple(meta["strides"]), num_res_units=int(meta["num_res_units"]))
-
-
-def select_device(device: str | torch.device = "auto") -> torch.device:
-    """``"auto"`` → CUDA if torch has it, else the CPU; otherwise the named device, checked."""
-    if isinstance(device, torch.device):
-        return device
-    name = str(device).lower()
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device: {device!r} requested but torch has no CUDA device here")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise ValueError(f"device: unknown device {device!r} (expected auto, cpu or cuda)")
-    return torch.device(name)
 
 
 @dataclass

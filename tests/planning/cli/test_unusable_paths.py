@@ -45,23 +45,6 @@ def fifo(tmp_path):
     assert sorted(os.listdir(path.parent)) == ["pipe.json"], "something was left behind"
 
 
-@pytest.fixture
-def null_device(tmp_path):
-    """A character device to write to: a private null device where we may make one (root).
-
-    Never the real /dev/null where it could be replaced: run as root, a writer
-    that renames over its target would turn the system's /dev/null into a file.
-    """
-    path = tmp_path / "null"
-    try:
-        os.mknod(path, 0o666 | stat.S_IFCHR, os.makedev(1, 3))
-    except (PermissionError, OSError):
-        if os.access("/dev", os.W_OK):
-            pytest.skip("cannot make a device node, and /dev/null could be replaced")
-        return Path("/dev/null")
-    return path
-
-
 @pytest.fixture(scope="module")
 def ct(tmp_path_factory):
     d = tmp_path_factory.mktemp("ct")

@@ -7,6 +7,9 @@ points on their surfaces (:mod:`fusion.pointsets`), and rigid CPD
 mixture centroids, so the result is ``us3d_from_ct`` directly. CT vessels
 outside the US field of view are harmless as centroids (no data claims
 them); false US detections are absorbed by the outlier weight ``w``.
+Method ``"partial"`` (the command's default) runs the other way round, the
+US points onto the CT ones, because its confidence asks whether the moving
+points lie on the fixed surface, which holds only for the US set.
 Seed 003 scores the result by the mean distance between tumour centroids
 (landmarks) in the US and mapped from the CT: :func:`landmark_tre`.
 """
@@ -78,7 +81,9 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
     multi-start of :func:`fusion.cpd.rigid_cpd` runs (its starts align the
     centroids). ``method``: ``"torch"`` (plain CPD), ``"pycpd"`` or
     ``"partial"`` (:func:`fusion.cpd.partial.register_partial`: for partly
-    overlapping sets, with a confidence in ``cpd.confidence``).
+    overlapping sets, with a confidence in ``cpd.confidence``; it registers
+    the US points onto the CT ones, so ``cpd.fixed_from_moving`` is then
+    ``ct_from_us3d``, while ``us3d_from_ct`` is always the answer).
     """
     times = {}
     t = time.perf_counter()
@@ -109,16 +114,22 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
     us_pts = vessel_points(us_mask, points, rng, name="US vessel mask")
     times["points"] = time.perf_counter() - t
     t = time.perf_counter()
-    if method == "partial":  # issue 16: no sliding on partly overlapping sets, a confidence
+    if method == "partial":  # no sliding on partly overlapping sets, and a confidence
         from fusion.cpd.partial import register_partial
 
-        result = register_partial(us_pts, ct_pts, init, w=w, seed=rng, device=device,
+        # The US points onto the CT ones, the direction its settings and confidence were
+        # measured in: the inlier share it checks is the moving set's, and only the US set
+        # lies wholly on the other (most CT vessels are outside the US field).
+        start = None if init is None else tf.invert(tf.as_transform(init, "init"))
+        result = register_partial(ct_pts, us_pts, start, w=w, seed=rng, device=device,
                                   callback=callback, **cpd_options)
+        us3d_from_ct = tf.invert(result.fixed_from_moving)
     else:
         result = rigid_cpd(us_pts, ct_pts, w=w, method=method, init=init, seed=rng,
                            device=device, callback=callback, **cpd_options)
+        us3d_from_ct = result.fixed_from_moving
     times["cpd"] = time.perf_counter() - t
-    return VesselRegistration(result.fixed_from_moving, result, ct_pts, us_pts, ct_mask,
+    return VesselRegistration(us3d_from_ct, result, ct_pts, us_pts, ct_mask,
                               us_mask, ct_source, us_source, times)
 
 

@@ -43,7 +43,7 @@ import numpy as np
 from calib import transforms as tf
 
 __all__ = ["GENERATORS", "VesselTree", "VesselPair", "abdomen_tree", "coral_tree",
-           "make_vessel_pair"]
+           "draw_start", "make_vessel_pair"]
 
 GENERATORS = ("abdomen", "coral")
 _ASPECT = np.array([1.0, 0.9, 0.7])  # field box: lateral, depth, elevation (relative)
@@ -234,6 +234,15 @@ def _random_rotation(angle: float, rng: np.random.Generator) -> np.ndarray:
     return tf.transform_from_rotvec([0.0, 0.0, 0.0, *(angle * axis)])[:3, :3]
 
 
+def draw_start(rng: np.random.Generator, max_deg: float, max_mm: float
+               ) -> tuple[float, np.ndarray, np.ndarray]:
+    """A start's error: angle (rad) uniform up to ``max_deg``, a shift (mm) of uniform length up
+    to ``max_mm`` in a random direction, and the rotation by that angle about a random axis."""
+    angle = rng.uniform(0.0, np.radians(max_deg))
+    shift = rng.uniform(0.0, max_mm) * _unit(rng.normal(size=3))
+    return angle, shift, _random_rotation(angle, rng)
+
+
 def _place_field(pts: np.ndarray, overlap: float, rng: np.random.Generator
                  ) -> tuple[np.ndarray, np.ndarray]:
     """A box (``ct_from_us``, size) holding ``overlap`` of ``pts``, by bisection on its scale."""
@@ -352,10 +361,8 @@ def make_vessel_pair(generator: str = "abdomen", overlap: float = 0.5, missing: 
     lm_fixed = np.vstack([bif, tf.apply(ct_from_us, core)])
 
     # Start: truth composed with a rotation about the moving centroid and a shift of it.
-    angle = rng.uniform(0.0, np.radians(max_start_deg))
-    shift = rng.uniform(0.0, max_start_mm) * _unit(rng.normal(size=3))
+    angle, shift, rot = draw_start(rng, max_start_deg, max_start_mm)
     c = moving.mean(axis=0)
-    rot = _random_rotation(angle, rng)
     start = ct_from_us @ tf.make_transform(rot, c + shift - rot @ c)
     return VesselPair(
         generator=tree.name, seed=int(seed), fixed=fixed, fixed_is_ct_only=fixed_ct_only,

@@ -48,10 +48,10 @@ def add_train_commands(sub: argparse._SubParsersAction) -> None:
         "a few phantom 3D US volumes. Held-out seeds stay for usnav bench segmentation.")
     p.add_argument("--out", required=True, help="model file to write (.pt)")
     p.add_argument("--modality", choices=("ct", "us"), default="us", help="us (default) or ct")
-    p.add_argument("--epochs", type=int, default=40,
-                   help="epochs of CT training or of US pre-training (40)")
+    p.add_argument("--epochs", type=int,
+                   help="epochs of CT training or of US pre-training (ct 240, us 80)")
     p.add_argument("--fine-tune-epochs", type=int,
-                   help="US only: epochs of fine-tuning on phantom US (60)")
+                   help="US only: epochs of fine-tuning on phantom US (120)")
     p.add_argument("--steps-per-epoch", type=int, default=20,
                    help="optimiser steps per epoch (20)")
     p.add_argument("--batch", type=int, default=2, help="patches per step (2)")
@@ -146,7 +146,7 @@ def _train_vessels(args: argparse.Namespace) -> int:
     check_output(args.out, "--out")
     _check_threads(args.threads)
     for flag in ("epochs", "steps_per_epoch", "batch"):
-        if getattr(args, flag) < 1:
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')}: expected a positive integer, got "
                              f"{getattr(args, flag)}")
     if args.fine_tune_epochs is not None:

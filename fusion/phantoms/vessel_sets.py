@@ -41,14 +41,19 @@ from fusion.unet import (
     train_model,
 )
 
-__all__ = ["CT_SEEDS", "US_SEEDS", "EVAL_SEEDS", "us_style_from_ct", "train_phantom_model"]
+__all__ = ["CT_SEEDS", "US_SEEDS", "EVAL_SEEDS", "EPOCHS", "us_style_from_ct",
+           "train_phantom_model"]
 
 CT_SEEDS = (100, 101, 102, 103, 104, 105)
 US_SEEDS = (110, 111, 112)
 US_BREATH_HOLDS = (0.0, 1.0, 2.0)
 EVAL_SEEDS = (200, 201, 202)
 TRANSITION_PER_CT = 2
-FINE_TUNE_EPOCHS = 60
+# Epochs of 20 steps: CT training, or US pre-training; then US fine-tuning. The CT model's
+# held-out Dice rose with training (0.81 at 40 epochs, 0.89 at 120, 0.92 at 240); the US
+# model's from 0.80 (40 + 60) to 0.83 (80 + 120). About 7 and 6 minutes on one core.
+EPOCHS = {"ct": 240, "us": 80}
+FINE_TUNE_EPOCHS = 120
 
 
 def us_style_from_ct(case, rng: np.random.Generator, size: str = "small"
@@ -94,19 +99,21 @@ def _say(log, text: str) -> None:
         log(text)
 
 
-def train_phantom_model(modality: str, epochs: int = 40, fine_tune_epochs: int | None = None,
+def train_phantom_model(modality: str, epochs: int | None = None,
+                        fine_tune_epochs: int | None = None,
                         steps_per_epoch: int = 20, batch: int = 2, channels=(8, 16, 32, 64),
                         patch=(48, 48, 48), size: str = "small", seed: int = 0, device="auto",
                         progress: bool = True, log=print, ct_seeds=CT_SEEDS,
                         us_seeds=US_SEEDS, lr: float = 3e-3) -> VesselUNet:
     """Seed 003's recipe on the digital abdomen: a CT model, or a pre-trained, fine-tuned US one.
 
-    ``epochs``: CT training, or US pre-training on the transition set;
-    ``fine_tune_epochs`` (US only; default :data:`FINE_TUNE_EPOCHS`) on the
+    ``epochs``: CT training, or US pre-training on the transition set
+    (default :data:`EPOCHS` of the modality); ``fine_tune_epochs`` (US only; default :data:`FINE_TUNE_EPOCHS`) on the
     phantom US of ``us_seeds`` at a third of the learning rate.
     """
     start = time.perf_counter()
     meta = default_meta(modality, channels=channels, patch=patch)
+    epochs = EPOCHS[modality] if epochs is None else epochs
     model = new_model(meta, seed)
     rng = np.random.default_rng([int(seed), 3])
     cases = []

@@ -5,7 +5,8 @@ Volumes are resampled to the model's grid and intensity window
 centred on a vessel voxel (vessels fill well under 1 % of a CT, so uniform
 patches alone would teach "no vessel"), the rest anywhere; patches are
 flipped along the lateral and elevation axes (never along the beam, whose
-attenuation has a direction) and given a random gain and offset. The loss is
+attenuation has a direction) and given a random gain and offset (:data:`JITTER`,
+small for CT, whose numbers are calibrated). The loss is
 MONAI's ``DiceCELoss`` on the one sigmoid channel. The patch sampler is a few
 lines of numpy rather than MONAI's dictionary transforms so that one seeded
 generator fixes every draw: the same seed gives the same weights.
@@ -27,7 +28,11 @@ import torch
 from fusion.unet.model import VesselUNet, check_volume, select_device
 
 __all__ = ["TrainingVolume", "prepare_volume", "resample_to_spacing", "normalise",
-           "train_model"]
+           "train_model", "JITTER"]
+
+# Random gain and offset of a patch's 0..1 intensities: US gain differs between machines and
+# settings; CT numbers are calibrated (HU), so a CT patch is only nudged (±2 %, ±10 HU).
+JITTER = {"ct": (0.02, 0.02), "us": (0.15, 0.08)}
 
 
 @dataclass
@@ -81,7 +86,7 @@ def prepare_volume(image: sitk.Image, mask: sitk.Image, meta: dict,
 
 
 def _patch(vol: TrainingVolume, fg: np.ndarray, patch, rng: np.random.Generator,
-           positive: bool) -> tuple[np.ndarray, np.ndarray]:
+           positive: bool, jitter=(0.15, 0.08)) -> tuple[np.ndarray, np.ndarray]:
     shape = np.array(vol.image.shape)
     p = np.array(patch)
     if positive and len(fg):
@@ -94,19 +99,22 @@ def _patch(vol: TrainingVolume, fg: np.ndarray, patch, rng: np.random.Generator,
     for axis in (0, 2):  # elevation and lateral; never the beam (axis 1)
         if rng.random() < 0.5:
             x, y = np.flip(x, axis), np.flip(y, axis)
-    x = x * np.float32(rng.uniform(0.85, 1.15)) + np.float32(rng.uniform(-0.08, 0.08))
+    gain, offset = jitter
+    x = x * np.float32(rng.uniform(1 - gain, 1 + gain)) + np.float32(rng.uniform(-offset, offset))
     return np.ascontiguousarray(x, dtype=np.float32), np.ascontiguousarray(y, dtype=np.float32)
 
 
 def train_model(model: VesselUNet, volumes: list[TrainingVolume], epochs: int,
                 steps_per_epoch: int = 20, batch: int = 2, lr: float = 2e-3,
                 positive_fraction: float = 0.5, seed: int = 0, device="auto",
-                progress: bool = True, stage: str = "train") -> dict:
+                progress: bool = True, stage: str = "train", jitter=None) -> dict:
     """Train ``model`` in place on random patches of ``volumes``; returns the training record.
 
     An epoch is ``steps_per_epoch`` Adam steps of ``batch`` patches; the
     learning rate falls by cosine annealing to a tenth over all epochs. The
     same ``seed``, volumes and settings give the same weights on the CPU.
+    ``jitter`` (gain, offset) bounds the random intensity change of each
+    patch; default :data:`JITTER` of the model's modality.
     """
     from monai.losses import DiceCELoss
     from tqdm import tqdm
@@ -117,6 +125,7 @@ def train_model(model: VesselUNet, volumes: list[TrainingVolume], epochs: int,
         if not isinstance(v, int | np.integer) or v < 1:
             raise ValueError(f"{name}: expected a positive integer, got {v!r}")
     dev = select_device(device)
+    jitter = JITTER[model.modality] if jitter is None else tuple(float(j) for j in jitter)
     patch = tuple(model.meta["patch"])
     for v in volumes:
         if v.image.ndim != 3 or any(n < q for n, q in zip(v.image.shape, patch, strict=True)):
@@ -143,7 +152,7 @@ def train_model(model: VesselUNet, volumes: list[TrainingVolume], epochs: int,
                 for _ in range(batch):
                     k = int(rng.integers(len(volumes)))
                     x, y = _patch(volumes[k], fgs[k], patch, rng,
-                                  rng.random() < positive_fraction)
+                                  rng.random() < positive_fraction, jitter)
                     xs.append(x)
                     ys.append(y)
                 x = torch.from_numpy(np.stack(xs)[:, None]).to(dev)
@@ -161,6 +170,7 @@ def train_model(model: VesselUNet, volumes: list[TrainingVolume], epochs: int,
     net.eval()
     record = {"stage": stage, "epochs": int(epochs), "steps_per_epoch": int(steps_per_epoch),
               "batch": int(batch), "lr": float(lr), "seed": int(seed), "device": str(dev),
+              "jitter": list(jitter),
               "volumes": [v.name for v in volumes], "loss_per_epoch": losses,
               "seconds": time.perf_counter() - start}
     model.meta.setdefault("training", {}).setdefault("stages", []).append(record)

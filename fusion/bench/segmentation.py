@@ -8,7 +8,10 @@ vesselness filter, measured in the same run (US Dice ≥ 0.80); its inference
 time on a paper-size US volume (≤ 10 s on two cores); then the whole 3D
 US–CT pipeline (:func:`fusion.vessel_registration.register_vessels`, the
 robust multi-start, no initial guess) with each segmenter, scored by the
-tumour-centroid TRE at several breath holds (the U-Net at least as good).
+tumour-centroid TRE at several breath holds (the U-Net at least as good),
+and on the partial-overlap protocol of the CPD benchmark run on volumes
+(:mod:`fusion.bench.segmentation_partial`: the US cut to fields holding 30,
+50 and 70 % of the CT tree, starts up to 20° / 20 mm, ``method="partial"``).
 
 The models are the bundled ones unless ``--ct-model`` / ``--us-model`` name
 others; ``--train-epochs N`` trains both from scratch first (seed 003's
@@ -27,7 +30,8 @@ __all__ = ["add_benchmarks", "run_segmentation_benchmark"]
 US_DICE_GOAL = 0.80
 INFERENCE_GOAL_S = 10.0
 COLUMNS = ("case", "segmenter", "Dice mean", "Dice min", "centreline recall",
-           "seconds / volume", "TRE mm", "note")
+           "seconds / volume", "TRE mm", "TRE mm max", "rotation ° mean", "success",
+           "wrong flagged", "right flagged", "note")
 
 
 def add_benchmarks(bench: argparse._SubParsersAction) -> None:
@@ -36,12 +40,17 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
         description="Dice and centreline recall of the vessel U-Net and of the vesselness "
         "filter on held-out digital abdomen seeds (CT and 3D US, same run), the U-Net's "
         "inference time on a paper-size US volume, and the 3D US-CT pipeline's landmark TRE "
-        "with each segmenter at several breath holds.")
+        "with each segmenter at several breath holds and on US fields that hold 30, 50 and "
+        "70 percent of the CT vessel tree (starts up to 20 degrees / 20 mm off).")
     p.add_argument("--quick", action="store_true",
-                   help="one held-out seed, two breath holds, no paper-size timing")
+                   help="one held-out seed, two breath holds, no paper-size timing, the "
+                   "partial-overlap rows at 50 percent from two starts")
     p.add_argument("--seeds", help="held-out phantom seeds, comma-separated (200,201,202)")
     p.add_argument("--breath-holds", default="0,0.5,1,1.5,2",
                    help="breath holds (s) of the pipeline rows; empty: skip them (0,0.5,1,1.5,2)")
+    p.add_argument("--partial-starts", type=int, default=7,
+                   help="starts per seed and US field of the partial-overlap pipeline rows; "
+                   "0: skip them (7)")
     p.add_argument("--ct-model", help="CT model file (default: the bundled one)")
     p.add_argument("--us-model", help="US model file (default: the bundled one)")
     p.add_argument("--train-epochs", type=int,
@@ -69,6 +78,9 @@ def _run(args: argparse.Namespace) -> int:
                   ) if args.breath_holds.strip() else ()
     if args.quick and args.breath_holds == "0,0.5,1,1.5,2":
         holds = (0.0, 1.0)
+    if args.partial_starts < 0:
+        raise ValueError(f"--partial-starts: expected a non-negative integer, "
+                         f"got {args.partial_starts}")
     if args.threads < 1:
         raise ValueError(f"--threads: expected a positive integer, got {args.threads}")
     if args.train_epochs is not None and args.train_epochs < 1:
@@ -76,7 +88,7 @@ def _run(args: argparse.Namespace) -> int:
     rows, settings = run_segmentation_benchmark(
         quick=args.quick, seeds=seeds, breath_holds=holds, ct_model=args.ct_model,
         us_model=args.us_model, train_epochs=args.train_epochs, threads=args.threads,
-        device=args.device)
+        device=args.device, partial_starts=args.partial_starts)
     report("segmentation", rows, args.out, settings, COLUMNS)
     return 0
 
@@ -182,8 +194,13 @@ def _pipeline_rows(seed: int, holds, models, device) -> list[dict]:
 
 def run_segmentation_benchmark(quick: bool = False, seeds=None, breath_holds=(0.0, 1.0),
                                ct_model=None, us_model=None, train_epochs=None,
-                               threads: int = 2, device="auto") -> tuple[list[dict], dict]:
-    """Rows of the benchmark (see the module docstring) and its settings."""
+                               threads: int = 2, device="auto", partial_starts: int = 7
+                               ) -> tuple[list[dict], dict]:
+    """Rows of the benchmark (see the module docstring) and its settings.
+
+    ``partial_starts``: starts per seed and field of the partial-overlap
+    pipeline rows (0: none; ``quick``: two, on the 50 % field only).
+    """
     import torch
 
     from fusion.phantoms.vessel_sets import EVAL_SEEDS
@@ -201,6 +218,14 @@ def run_segmentation_benchmark(quick: bool = False, seeds=None, breath_holds=(0.
         rows.append(_paper_timing_row(seeds[0], models["us"], device, threads))
     if breath_holds:
         rows += _pipeline_rows(seeds[0], breath_holds, models, device)
+    partial_runs = []
+    if partial_starts:
+        from fusion.bench.segmentation_partial import OVERLAPS, partial_pipeline_rows
+
+        more, partial_runs = partial_pipeline_rows(
+            seeds, _segment, models, device, overlaps=(0.5,) if quick else OVERLAPS,
+            starts=min(partial_starts, 2) if quick else partial_starts)
+        rows += more
     settings = {
         "held_out_seeds": list(seeds), "breath_holds_s": list(breath_holds),
         "phantom_size": "small (paper size for the timing row)", "threads": threads,
@@ -211,5 +236,12 @@ def run_segmentation_benchmark(quick: bool = False, seeds=None, breath_holds=(0.
                              "the truth inside the mask) against the phantom's vessel labels",
         "pipeline rows": "register_vessels (5000 points, robust multi-start, no init) with "
                          "each segmenter's masks; TRE = mean tumour-centroid distance",
+        "partial-overlap rows": "fusion.bench.segmentation_partial: the held-out seeds' 3D US "
+                                "(breath hold 1 s) cut to a box holding 30/50/70 % of the CT "
+                                "vessel surface points, both volumes segmented by each "
+                                "segmenter, register_vessels(method='partial', 2500 points) "
+                                "from starts up to 20 degrees / 20 mm; TRE over the tumours "
+                                "in the field; wrong = > 3 degrees or > 3 mm",
+        "partial-overlap runs": partial_runs,
     }
     return rows, settings

@@ -108,8 +108,9 @@ def train_phantom_model(modality: str, epochs: int | None = None,
     """Seed 003's recipe on the digital abdomen: a CT model, or a pre-trained, fine-tuned US one.
 
     ``epochs``: CT training, or US pre-training on the transition set
-    (default :data:`EPOCHS` of the modality); ``fine_tune_epochs`` (US only; default :data:`FINE_TUNE_EPOCHS`) on the
-    phantom US of ``us_seeds`` at a third of the learning rate.
+    (default :data:`EPOCHS` of the modality); ``fine_tune_epochs`` (US
+    only; default :data:`FINE_TUNE_EPOCHS`) on the phantom US of
+    ``us_seeds`` at a third of the learning rate.
     """
     start = time.perf_counter()
     meta = default_meta(modality, channels=channels, patch=patch)

@@ -10,6 +10,9 @@ the same points:
 
 - ``partial``: ours, :func:`fusion.cpd.partial.register_partial` (the
   default of ``usnav register points|vessels``), with its confidence;
+- ``partial-dense`` (only when named in ``methods``): the same with
+  ``engine="dense"``, the torch engine on all the points that it used
+  before :mod:`fusion.cpd.sparse`, to time the two in one run;
 - ``torch``: ours, plain rigid CPD (:func:`fusion.cpd.rigid_cpd`, w = 0.1,
   at most 200 iterations, tolerance 1e-8), scored by the same confidence
   check (:func:`fusion.cpd.partial.assess`) so that the check is measured on
@@ -32,6 +35,7 @@ __all__ = ["run_partial_benchmark", "OURS", "OVERLAPS"]
 OVERLAPS = (0.3, 0.5, 0.7)
 GENERATOR_IDS = {"abdomen": 0, "coral": 1}
 OURS = ("partial", "torch")
+EXTRA = ("partial-dense",)  # run only when named
 SUCCESS_DEG, SUCCESS_MM = 1.0, 1.5
 WRONG_DEG, WRONG_MM = 3.0, 3.0  # a run this far from the truth should be flagged
 
@@ -118,14 +122,15 @@ def run_partial_benchmark(cases: int = 20, seed: int = 0, threads: int | None = 
     if bad:
         raise ValueError(f"generators: unknown {bad} (expected {tuple(GENERATOR_IDS)})")
     methods = tuple(OURS + tuple(PEERS)) if methods is None else tuple(methods)
-    unknown = [m for m in methods if m not in OURS and m not in PEERS]
+    ours = OURS + EXTRA
+    unknown = [m for m in methods if m not in ours and m not in PEERS]
     if unknown:
-        raise ValueError(f"methods: unknown {unknown} (expected {OURS + tuple(PEERS)})")
-    missing = {m: peer_missing(m) for m in methods if m not in OURS}
+        raise ValueError(f"methods: unknown {unknown} (expected {ours + tuple(PEERS)})")
+    missing = {m: peer_missing(m) for m in methods if m not in ours}
     for m, why in missing.items():
         if why:
             _say(f"skipping {m}: {why}")
-    run_methods = [m for m in methods if m in OURS or not missing[m]]
+    run_methods = [m for m in methods if m in ours or not missing[m]]
     results = {(g, o, m): ([], [], 0, []) for g in generators for o in overlaps
                for m in run_methods}
     start_errors, records = [], []
@@ -142,16 +147,17 @@ def run_partial_benchmark(cases: int = 20, seed: int = 0, threads: int | None = 
                                         seed=seed * 1000 + i, tree=tree)
                 start_errors.append(_score(pair, pair.start))
                 for m in run_methods:
-                    if m not in OURS and peer_cases is not None \
+                    if m not in ours and peer_cases is not None \
                             and i - first_case >= peer_cases:
                         continue
                     scores, seconds, failed, flags = results[(g, o, m)]
                     t = time.perf_counter()
                     conf = None
                     try:
-                        if m == "partial":
+                        if m in ("partial", "partial-dense"):
+                            engine = "dense" if m == "partial-dense" else "auto"
                             r = register_partial(pair.fixed, pair.moving, pair.start,
-                                                 threads=threads, seed=0)
+                                                 threads=threads, seed=0, engine=engine)
                             m_out, conf = r.fixed_from_moving, r.confidence
                         elif m == "torch":
                             r = rigid_cpd(pair.fixed, pair.moving, w=0.1, init=pair.start,
@@ -206,7 +212,10 @@ def run_partial_benchmark(cases: int = 20, seed: int = 0, threads: int | None = 
                         "TRE mm mean": float(s[:, 2].mean())},
         "options": {"partial": "register_partial(init=start): usnav register points' default "
                     "(w = 0.1, sigma starts at 10 mm, floor 0.85 x spacing, at most 300 "
-                    "iterations, tolerance 1e-8, 4 check runs)",
+                    "iterations, tolerance 1e-8, 4 check runs; engine auto: sparse on the "
+                    "CPU, dense on a GPU)",
+                    "partial-dense": "the same with engine='dense' (the torch engine on all "
+                    "the points)",
                     "torch": "rigid_cpd(w=0.1, init=start, max_iterations=200, "
                     "tolerance=1e-8): plain CPD", "peers": _peer_options()},
         "success": f"rotation <= {SUCCESS_DEG} degree and mean landmark TRE <= {SUCCESS_MM} mm",

@@ -11,8 +11,11 @@ the CT with rigid CPD (Myronenko & Song, IEEE TPAMI 32(12), 2010):
 - :mod:`.registration` — :func:`rigid_cpd` (multi-start, coarse to fine,
   :class:`CPDResult`) and :func:`cpd_log_likelihood`;
 - :mod:`.partial` — :func:`register_partial` for sets that overlap only
-  partly (issue 16: σ from the start's uncertainty, a floor at the point
-  spacing) and :func:`assess`, the confidence of a result.
+  partly (σ from the start's uncertainty, a floor at the point spacing)
+  and :func:`assess`, the confidence of a result;
+- :mod:`.sparse` — the EM ``register_partial`` runs on the CPU: dense on
+  stratified subsets while σ is large, then CPD's posterior over the k-d
+  tree's pairs within 5 σ, SQUAREM once σ settles.
 """
 
 from fusion.cpd.engine import CPDProgress, default_threads, select_device

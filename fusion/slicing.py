@@ -21,13 +21,13 @@ homogeneous pixel coordinates, followed by trilinear interpolation with
 call, on CPU here and on a GPU where there is one; SimpleITK's ``Resample``
 would need one call per plane). Only the batched Euler-to-matrix step is
 written here, because :mod:`calib.transforms` builds one matrix at a time.
-Pixels whose point lies
-outside the volume, or outside the ultrasound fan of the 2D image, carry a
-``False`` mask and are left out of the similarity instead of counting as
-zeros. The minimum overlap (a quarter of the fan pixels inside the volume)
-is ITK's long-standing rule for mean-squares metrics ("too many samples map
-outside moving image buffer"), so a pose that keeps only a sliver of the
-image inside the volume cannot win by averaging over a few dark pixels.
+Pixels whose point lies outside the volume, or outside the ultrasound fan of
+the 2D image, carry a ``False`` mask and are left out of the similarity
+instead of counting as zeros. The minimum overlap (a quarter of the fan
+pixels inside the volume) is ITK's long-standing rule for mean-squares
+metrics ("too many samples map outside moving image buffer"), so a pose that
+keeps only a sliver of the image inside the volume cannot win by averaging
+over a few dark pixels.
 
 The pyramid (seed 003 §V-B: sampling rates 1/4, 1/2, 1) smooths before it
 subsamples: a Gaussian of σ = f/3 pixels per axis for a reduction by f (the
@@ -49,24 +49,10 @@ import SimpleITK as sitk
 import torch
 from scipy import ndimage
 
-__all__ = [
-    "MIN_OVERLAP",
-    "PYRAMID_FACTORS",
-    "VolumeLevel",
-    "ImageLevel",
-    "resolve_device",
-    "matrices_from_params",
-    "check_volume",
-    "check_image",
-    "volume_level",
-    "downsample_volume",
-    "volume_pyramid",
-    "image_pyramid",
-    "fan_mask",
-    "sample_slices",
-    "slice_costs",
-    "cut_slice",
-]
+__all__ = ["MIN_OVERLAP", "PYRAMID_FACTORS", "VolumeLevel", "ImageLevel", "resolve_device",
+           "matrices_from_params", "check_volume", "check_image", "volume_level",
+           "downsample_volume", "volume_pyramid", "image_pyramid", "fan_mask", "sample_slices",
+           "slice_costs", "cut_slice"]
 
 MIN_OVERLAP = 0.25
 PYRAMID_FACTORS = (4, 2, 1)
@@ -404,23 +390,41 @@ def _grid_chunks(level: VolumeLevel, params, points):
     per_call = max(1, _MAX_POINTS_PER_CALL // len(pts))
     for start in range(0, len(maps), per_call):
         stop = min(start + per_call, len(maps))
-        m = torch.from_numpy(maps[start:stop].astype(np.float32)).to(dev)
-        grid = torch.einsum("pk,bik->bpi", q, m)  # (b, P, 3) as (x, y, z) normalised
+        # one (P, 3) × (3, 3b) product (a batched einsum costs 3×), stored point-major
+        m = torch.from_numpy(maps[start:stop].transpose(2, 0, 1).reshape(3, -1)).to(dev)
+        grid = (q @ m.to(torch.float32)).reshape(len(q), stop - start, 3)  # (x, y, z) norm.
         inside = grid.abs().amax(dim=2) <= 1.0 + 1e-6  # all three within [-1, 1]
-        yield slice(start, stop), grid, inside
+        yield slice(start, stop), grid.transpose(0, 1), inside.transpose(0, 1)
 
 
-def _trilinear(level: VolumeLevel, grid: torch.Tensor) -> torch.Tensor:
+def _grid_rows(grid: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Slices ``rows`` of a :func:`_grid_chunks` grid, copied point-major (6× faster)."""
+    return grid.transpose(0, 1).index_select(1, rows).transpose(0, 1)
+
+
+def _trilinear(level: VolumeLevel, grid: torch.Tensor, padding: str = "border") -> torch.Tensor:
+    """Values at ``grid`` (b, P, 3); ``padding="zeros"``: the same inside, a third cheaper."""
+    point_major = grid.transpose(0, 1)  # _grid_chunks' layout: sampled as it lies, no copy
+    if point_major.is_contiguous():
+        return torch.nn.functional.grid_sample(
+            level.data, point_major[None, :, :, None, :], mode="bilinear",
+            padding_mode=padding, align_corners=True)[0, 0, :, :, 0].transpose(0, 1)
     return torch.nn.functional.grid_sample(
-        level.data, grid[None, :, :, None, :], mode="bilinear", padding_mode="border",
+        level.data, grid[None, :, :, None, :], mode="bilinear", padding_mode=padding,
         align_corners=True)[0, 0, :, :, 0]
 
 
-def sample_slices(level: VolumeLevel, params, points) -> tuple[np.ndarray, np.ndarray]:
-    """Trilinear values (B, P) and inside-volume mask (B, P) at us2d ``points``, per params row."""
+def sample_slices(level: VolumeLevel, params, points, outside: str = "border"
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Trilinear values (B, P) and inside-volume mask (B, P) at us2d ``points``, per params row.
+
+    Points outside read the nearest edge voxel (``outside="border"``) or 0 (``"zeros"``: cheaper).
+    """
+    if outside not in ("border", "zeros"):
+        raise ValueError(f"outside: expected 'border' or 'zeros', got {outside!r}")
     values, inside = [], []
     for _, grid, ins in _grid_chunks(level, params, points):
-        values.append(_trilinear(level, grid).cpu().numpy())
+        values.append(_trilinear(level, grid, outside).cpu().numpy())
         inside.append(ins.cpu().numpy())
     return np.concatenate(values), np.concatenate(inside)
 
@@ -445,7 +449,10 @@ def slice_costs(level: VolumeLevel, params, points, target, similarity: str = "s
     n_rows = len(np.atleast_2d(np.asarray(params)))
     costs = np.full(n_rows, math.inf)
     overlap = np.zeros(n_rows)
-    tgt = torch.from_numpy(tgt_np).to(level.device)
+    # one-pass sums as matrix products with 1, t, t² (t centred for NCC: accurate in float64)
+    tgt = torch.from_numpy(tgt_np - (tgt_np.mean() if similarity == "ncc" else 0.0)).to(
+        level.device)
+    powers = torch.stack([torch.ones_like(tgt), tgt, tgt * tgt], dim=1)  # (P, 3)
     for rows, grid, inside in _grid_chunks(level, params, points):
         n = inside.sum(dim=1).to(torch.float64)
         frac = n / n_pts
@@ -453,19 +460,19 @@ def slice_costs(level: VolumeLevel, params, points, target, similarity: str = "s
         keep = torch.nonzero(frac >= min_overlap).reshape(-1)
         if keep.numel() == 0:
             continue
-        w = inside[keep].to(torch.float64)
-        s = _trilinear(level, grid[keep]).to(torch.float64)
-        n = n[keep]
+        if keep.numel() < len(inside):  # (a copy only where some slices are left out)
+            grid, inside = _grid_rows(grid, keep), inside[keep]
+        s = _trilinear(level, grid, "zeros").masked_fill_(~inside, 0.0).to(torch.float64)
+        n, st, stt = (inside.to(torch.float64) @ powers).unbind(dim=1)
+        ss, sst = (s @ powers[:, :2]).unbind(dim=1)
+        sss = torch.linalg.vecdot(s, s)
         if similarity == "ssd":
-            c = (w * (s - tgt) ** 2).sum(dim=1) / n
+            c = (sss - 2.0 * sst + stt).clamp_min(0.0) / n
         else:
-            mt = (w * tgt).sum(dim=1) / n
-            ms = (w * s).sum(dim=1) / n
-            dt = (tgt - mt[:, None]) * w
-            ds = (s - ms[:, None]) * w
-            cov = (dt * ds).sum(dim=1)
-            den = torch.sqrt((dt * dt).sum(dim=1) * (ds * ds).sum(dim=1))
-            ncc = torch.where(den > 0, cov / den.clamp_min(1e-300), torch.zeros_like(cov))
+            cov, var_s, var_t = sst - ss * st / n, sss - ss * ss / n, stt - st * st / n
+            flat = (var_s <= 1e-12 * sss) | (var_t <= 1e-12 * stt)  # flat to rounding: NCC 0
+            den = torch.sqrt(var_s.clamp_min(0.0) * var_t.clamp_min(0.0))
+            ncc = torch.where(flat, torch.zeros_like(cov), cov / den.clamp_min(1e-300))
             c = 1.0 - ncc
         idx = np.arange(rows.start, rows.stop)[keep.cpu().numpy()]
         costs[idx] = c.cpu().numpy()

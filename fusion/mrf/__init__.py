@@ -66,6 +66,15 @@ lets the finest level choose:
 3. at full resolution the 2 get ten steps on 8,000 fan pixels, and the one
    with the better similarity on every fan pixel is the result.
 
+The Levenberg–Marquardt steps take central differences (12 probe slices a
+step; forward differences, 6, lost half the successes on the §V-B
+registrations) and stop a hypothesis once its step is under a twentieth of
+the difference step (``LevelSettings.step_tolerance``). All hypotheses'
+probes are sampled in one batch and their steps solved in one batch of array
+operations (:func:`refine_many`); the similarities are one-pass sums (matrix
+products with the image's 1, t, t²) over trilinear samples that read 0
+outside the volume, where they are masked anyway.
+
 The fast preset's cost is bounded by design, not by the image's size (issue
 21): an image of more than 80,000 pixels is first reduced by the smallest
 integer factor that brings it under (an 820 × 616 frame at 0.085 mm against

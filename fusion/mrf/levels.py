@@ -283,7 +283,8 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
     seeds += [(cand[i], float(costs[i])) for i in order]
     if not seeds:  # nothing in the box overlaps the volume enough: keep the start
         return [(np.asarray(z, dtype=np.float64).copy(), cost)], len(cand), 0
-    refined = refine_many(problem, seeds, level.refine_iterations)
+    refined = refine_many(problem, seeds, level.refine_iterations, level.jacobian,
+                          level.step_tolerance)
     hypotheses = sorted(((z_r, c_r) for z_r, c_r, _ in refined), key=lambda h: h[1])
     return hypotheses, len(cand), sum(n for _, _, n in refined)
 
@@ -299,13 +300,19 @@ def refine_level(problem: _Problem, para, cost, iterations: int) -> tuple[np.nda
     return refine_many(problem, [(para, cost)], iterations)[0]
 
 
-def refine_many(problem: _Problem, seeds, iterations: int) -> list[tuple[np.ndarray, float, int]]:
+def refine_many(problem: _Problem, seeds, iterations: int, jacobian: str = "central",
+                tolerance: float = 0.05) -> list[tuple[np.ndarray, float, int]]:
     """:func:`refine_level` on each ``(para, cost)`` of ``seeds``, the hypotheses in lockstep.
 
     Each hypothesis takes the same steps as alone; the slices of all of them
     are sampled together, one batch for the probes and one for the trial
     steps per iteration, instead of two small batches per hypothesis.
+    ``jacobian``: ``"central"`` differences (12 probe slices a step) or
+    ``"forward"`` (6). A hypothesis stops once its accepted step moves no
+    parameter by more than ``tolerance`` of its difference step ``h``.
     """
+    if jacobian not in ("central", "forward"):
+        raise ValueError(f"jacobian: expected 'central' or 'forward', got {jacobian!r}")
     paras = [np.asarray(p, dtype=np.float64).copy() for p, _ in seeds]
     costs = [float(c) for _, c in seeds]
     mus = [1e-3] * len(seeds)
@@ -317,11 +324,12 @@ def refine_many(problem: _Problem, seeds, iterations: int) -> list[tuple[np.ndar
     arm = math.sqrt(float(np.mean(np.sum((problem.points - problem.centre[:2]) ** 2,
                                          axis=1)))) + voxel
     h = np.array([h_t / arm] * 3 + [h_t] * 3)
-    offsets = np.zeros((13, 6))
+    signs = (1.0, -1.0) if jacobian == "central" else (1.0,)
+    rows = 1 + len(signs) * 6
+    offsets = np.zeros((rows, 6))
     for i in range(6):
-        offsets[1 + 2 * i, i] = h[i]
-        offsets[2 + 2 * i, i] = -h[i]
-    target_cache: dict = {}
+        for k, sign in enumerate(signs):
+            offsets[1 + len(signs) * i + k, i] = sign * h[i]
     for step_count in range(1, iterations + 1):
         if not active:
             break
@@ -329,11 +337,18 @@ def refine_many(problem: _Problem, seeds, iterations: int) -> list[tuple[np.ndar
             steps[j] = step_count
         probe = np.concatenate([paras[j][None] + offsets for j in active])
         values, inside = slicing.sample_slices(problem.volume, problem.params(probe),
-                                               problem.points)
+                                               problem.points, "zeros")
+        if problem.similarity == "lncc":
+            found = [_lm_trials_lncc(problem, paras[j], values[rows * a:rows * (a + 1)],
+                                     inside[rows * a:rows * (a + 1)], h, mus[j])
+                     for a, j in enumerate(active)]
+        else:  # every hypothesis' step in one batch of array operations
+            found = _lm_trials_batch(problem, [paras[j] for j in active],
+                                     values.reshape(len(active), rows, -1),
+                                     inside.reshape(len(active), rows, -1), h,
+                                     [mus[j] for j in active])
         stepping, trial_rows = [], []
-        for a, j in enumerate(active):
-            trials = _lm_trials(problem, paras[j], values[13 * a:13 * a + 13],
-                                inside[13 * a:13 * a + 13], h, mus[j], target_cache)
+        for j, trials in zip(active, found, strict=True):
             if trials is not None:
                 stepping.append((j, trials))
                 trial_rows += [p for _, p in trials]
@@ -346,7 +361,7 @@ def refine_many(problem: _Problem, seeds, iterations: int) -> list[tuple[np.ndar
             if tc[best] < costs[j]:
                 step_norm = np.abs(trials[best][1] - paras[j]) / h
                 paras[j], costs[j], mus[j] = trials[best][1], float(tc[best]), trials[best][0]
-                if step_norm.max() < 0.05:
+                if step_norm.max() < tolerance:
                     continue
             else:
                 mus[j] *= 1000.0
@@ -357,44 +372,81 @@ def refine_many(problem: _Problem, seeds, iterations: int) -> list[tuple[np.ndar
     return [(paras[j], costs[j], steps[j]) for j in range(len(seeds))]
 
 
-def _standard_target(problem: _Problem, key: bytes, select, cache: dict):
-    """The image's values at the pixels ``select`` picks (standardised for NCC), cached by mask."""
-    if key not in cache:
-        target = problem.target[select].astype(np.float64)
-        if problem.similarity == "ncc":
-            target = (target - target.mean()) / max(float(target.std()), 1e-12)
-        cache[key] = target
-    return cache[key]
+def _damped_steps(paras, jtj, g, mus) -> list[list[tuple[float, np.ndarray]]]:
+    """The four trial steps ``(μ, para)`` per hypothesis from ``JᵀJ`` (A, 6, 6) and ``Jᵀr``.
 
-
-def _lm_trials(problem: _Problem, para, values, inside, h, mu, cache: dict):
-    """The trial steps ``[(μ, para)]`` of one LM iteration from its 13 probe slices (None: stop)."""
-    if problem.similarity == "lncc":  # whole patches, each standardised
-        k = local_ncc.PATCH
-        whole = inside.reshape(len(inside), -1, k).all(axis=(0, 2))
-        if whole.sum() < max(2, problem.min_overlap * len(whole)):
-            return None
-        s, _ = local_ncc.standardise_patches(
-            values.reshape(len(values), -1, k)[:, whole].astype(np.float64))
-        target, t_var = local_ncc.standardise_patches(
-            problem.target.reshape(-1, k)[whole].astype(np.float64))
-        s = (s * (t_var > 1e-6)[None, :, None]).reshape(len(s), -1)
-        target = (target * (t_var > 1e-6)[:, None]).reshape(-1)
-    else:
-        mask = inside.all(axis=0)
-        if mask.sum() < max(16, problem.min_overlap * len(problem.points)):
-            return None
-        s = values[:, mask].astype(np.float64)
-        target = _standard_target(problem, np.packbits(mask).tobytes(), mask, cache)
-        if problem.similarity == "ncc":
-            s = (s - s.mean(axis=1, keepdims=True)) / np.maximum(s.std(axis=1, keepdims=True),
-                                                                 1e-12)
-    r = s[0] - target
-    jac = np.stack([(s[1 + 2 * i] - s[2 + 2 * i]) / (2 * h[i]) for i in range(6)], axis=1)
-    jtj = jac.T @ jac
-    g = jac.T @ r
-    scale = np.sqrt(np.maximum(np.diag(jtj), 1e-30))
-    a = jtj / np.outer(scale, scale)
+    The normal equations are scaled by the diagonal of ``JᵀJ`` (Marquardt's
+    scaling) and damped by ``μ/10, μ, 10μ, 100μ``.
+    """
+    scale = np.sqrt(np.maximum(np.diagonal(jtj, axis1=1, axis2=2), 1e-30))  # (A, 6)
+    a = jtj / (scale[:, :, None] * scale[:, None, :])
     b = g / scale
-    return [(m, para - np.linalg.solve(a + m * np.eye(6), b) / scale)
-            for m in (mu * 0.1, mu, mu * 10.0, mu * 100.0)]
+    damping = np.asarray(mus, dtype=np.float64)[:, None] * np.array([0.1, 1.0, 10.0, 100.0])
+    steps = np.linalg.solve(a[:, None] + damping[..., None, None] * np.eye(6),
+                            np.broadcast_to(b[:, None, :, None], damping.shape + (6, 1)))
+    moved = np.asarray(paras)[:, None] - steps[..., 0] / scale[:, None]  # (A, 4, 6)
+    return [[(float(m), p) for m, p in zip(dm, pm, strict=True)]
+            for dm, pm in zip(damping, moved, strict=True)]
+
+
+def _lm_trials_batch(problem: _Problem, paras, values, inside, h, mus):
+    """The trial steps ``[(μ, para)]`` of one LM iteration for SSD and NCC, per hypothesis.
+
+    Returns one list per hypothesis, or None where too few pixels stay inside (it stops).
+
+    ``values`` and ``inside`` are (A, rows, P): each hypothesis' probe slices.
+    The pixels used are those inside the volume in all of a hypothesis' probes;
+    outside them every term is zero, so the sums equal those over the pixels kept.
+    """
+    mask = inside.all(axis=1)  # (A, P)
+    n = mask.sum(axis=1)
+    enough = n >= max(16, problem.min_overlap * len(problem.points))
+    out: list = [None] * len(paras)
+    if not enough.any():
+        return out
+    sel = np.flatnonzero(enough)
+    w = mask[sel].astype(np.float64)
+    nn = n[sel].astype(np.float64)
+    s = values[sel].astype(np.float64) * w[:, None]
+    t = problem.target.astype(np.float64)[None] * w
+    if problem.similarity == "ncc":  # standardised over each hypothesis' own pixels
+        s = (s - (s.sum(axis=2) / nn[:, None])[..., None]) * w[:, None]
+        s /= np.maximum(np.sqrt((s * s).sum(axis=2) / nn[:, None]), 1e-12)[..., None]
+        t = (t - (t.sum(axis=1) / nn)[:, None]) * w
+        t /= np.maximum(np.sqrt((t * t).sum(axis=1) / nn), 1e-12)[:, None]
+    r = s[:, 0] - t  # (A, P), zero outside the pixels kept
+    if s.shape[1] == 13:  # central differences
+        jac = (s[:, 1::2] - s[:, 2::2]) / (2.0 * h[None, :, None])  # (A, 6, P)
+    else:
+        jac = (s[:, 1:] - s[:, :1]) / h[None, :, None]
+    jtj = jac @ jac.transpose(0, 2, 1)
+    g = (jac @ r[..., None])[..., 0]
+    steps = _damped_steps([paras[i] for i in sel], jtj, g, [mus[i] for i in sel])
+    for i, trial in zip(sel, steps, strict=True):
+        out[i] = trial
+    return out
+
+
+def _lm_trials_lncc(problem: _Problem, para, values, inside, h, mu):
+    """The trial steps ``[(μ, para)]`` of one LM iteration on local NCC (None: stop).
+
+    ``values`` and ``inside`` hold the slice at ``para`` and then, per parameter,
+    the slices at ``+h`` and ``−h`` (central differences) or at ``+h`` only
+    (forward differences); the residual runs over the whole patches, each standardised.
+    """
+    k = local_ncc.PATCH
+    whole = inside.reshape(len(inside), -1, k).all(axis=(0, 2))
+    if whole.sum() < max(2, problem.min_overlap * len(whole)):
+        return None
+    s, _ = local_ncc.standardise_patches(
+        values.reshape(len(values), -1, k)[:, whole].astype(np.float64))
+    target, t_var = local_ncc.standardise_patches(
+        problem.target.reshape(-1, k)[whole].astype(np.float64))
+    s = (s * (t_var > 1e-6)[None, :, None]).reshape(len(s), -1)
+    target = (target * (t_var > 1e-6)[:, None]).reshape(-1)
+    r = s[0] - target
+    if len(s) == 13:  # central differences
+        jac = (s[1::2] - s[2::2]) / (2.0 * h[:, None])  # (6, P)
+    else:
+        jac = (s[1:] - s[0]) / h[:, None]
+    return _damped_steps([para], (jac @ jac.T)[None], (jac @ r)[None], [mu])[0]

@@ -82,7 +82,7 @@ def lncc_costs(level: slicing.VolumeLevel, params, points, target,
         keep = torch.nonzero(frac >= min_overlap).reshape(-1)
         if keep.numel() == 0:
             continue
-        s = slicing._trilinear(level, grid[keep]).to(torch.float64)
+        s = slicing._trilinear(level, slicing._grid_rows(grid, keep), "zeros").to(torch.float64)
         s_std, s_var = standardise_patches(s.reshape(len(keep), n_patches, PATCH))
         use = whole[keep] & informative[None] & (s_var > _FLAT)
         ncc = (s_std * t_std[None]).sum(-1)

@@ -272,7 +272,8 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
                     found[i] = (z, cost)
                     n_mrf += n
             if lv.refine_iterations > 0 and live:
-                refined = refine_many(prob, [found[i] for i in live], lv.refine_iterations)
+                refined = refine_many(prob, [found[i] for i in live], lv.refine_iterations,
+                                      lv.jacobian, lv.step_tolerance)
                 for i, (z, cost, n) in zip(live, refined, strict=True):
                     found[i] = (z, cost)
                     n_ref += n

@@ -50,6 +50,11 @@ class LevelSettings:
     ``keep``: hypotheses this level hands to the next, the best by its cost
     (1 = a single search path, as the paper); those the last level keeps are
     judged by the similarity on every fan pixel at full resolution.
+    ``jacobian``: the Levenberg–Marquardt steps' differences, ``"central"``
+    (12 probe slices a step) or ``"forward"`` (6); ``step_tolerance``: a
+    hypothesis stops once a step moves no parameter by more than this fraction
+    of its difference step (half a voxel in translation, as much at the image's
+    mean radius in rotation).
     """
 
     factor: int
@@ -63,6 +68,8 @@ class LevelSettings:
     global_candidates: int = 0
     global_keep: int = 8
     keep: int = 1
+    jacobian: str = "central"
+    step_tolerance: float = 0.05
 
     def radii(self) -> np.ndarray:
         return np.array([self.rotation_radius] * 3 + [self.translation_radius] * 3)
@@ -128,6 +135,12 @@ class SearchSettings:
             if lv.global_candidates < 0 or lv.global_keep < 1 or lv.keep < 1:
                 raise ValueError(f"{where}: global_candidates must be ≥ 0, global_keep and "
                                  "keep ≥ 1")
+            if lv.jacobian not in ("central", "forward"):
+                raise ValueError(f"{where}: jacobian must be 'central' or 'forward', got "
+                                 f"{lv.jacobian!r}")
+            if not (math.isfinite(lv.step_tolerance) and lv.step_tolerance >= 0):
+                raise ValueError(f"{where}: step_tolerance must be a non-negative number, "
+                                 f"got {lv.step_tolerance}")
             if lv.pixels is not None and lv.pixels < 16:
                 raise ValueError(f"{where}: pixels must be None (all) or at least 16, "
                                  f"got {lv.pixels}")

@@ -203,6 +203,74 @@ def test_refining_hypotheses_together_takes_each_ones_own_steps(pair):
         assert c_all == pytest.approx(c_one, abs=1e-12)
 
 
+def _level_problem(pair, similarity, step=3):
+    from fusion import slicing
+
+    level = slicing.volume_pyramid(pair.us3d, (2,), "cpu")[0]
+    pixels, sp, fan = slicing.check_image(pair.us2d, pair.spacing, pair.fan)
+    img = slicing.image_pyramid(pixels, sp, fan, (2,))[0]
+    idx = np.flatnonzero(img.mask.reshape(-1))[::step]
+    centre = np.append(img.points(idx).mean(axis=0), 0.0)
+    bound = np.array([0.3] * 3 + [30.0] * 3)
+    return _Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], similarity,
+                    slicing.MIN_OVERLAP, pair.params - bound, pair.params + bound, centre,
+                    mrf.search_frame(pair.params, centre))
+
+
+@pytest.mark.parametrize("similarity", ["ssd", "ncc"])
+def test_batched_lm_step_is_each_hypothesis_own_step_on_its_own_pixels(pair, similarity):
+    """The batch of Levenberg–Marquardt steps equals, per hypothesis, the step computed
+    directly on the pixels that stay inside the volume in all its probes (its own mask)."""
+    from fusion import slicing
+    from fusion.mrf.levels import _lm_trials_batch
+
+    problem = _level_problem(pair, similarity)
+    z0 = np.concatenate([pair.params[:3], np.zeros(3)])
+    paras = [z0 + np.array([0.02, -0.01, 0.03, dx, 1.0, -0.5]) for dx in (0.0, 12.0, 20.0)]
+    h = np.array([0.004] * 3 + [0.5] * 3)
+    offsets = np.zeros((13, 6))
+    for i in range(6):
+        offsets[1 + 2 * i, i], offsets[2 + 2 * i, i] = h[i], -h[i]
+    probe = np.concatenate([p[None] + offsets for p in paras])
+    values, inside = slicing.sample_slices(problem.volume, problem.params(probe), problem.points)
+    values, inside = values.reshape(3, 13, -1), inside.reshape(3, 13, -1)
+    kept = inside.all(axis=1).mean(axis=1)
+    assert 0.25 < kept[2] < kept[1] < kept[0]  # three different masks
+    mus = [1e-3, 0.1, 10.0]
+    batch = _lm_trials_batch(problem, paras, values, inside, h, mus)
+    for p, v, m, mu, trials in zip(paras, values, inside, mus, batch, strict=True):
+        keep = m.all(axis=0)
+        s, t = v[:, keep].astype(np.float64), problem.target[keep].astype(np.float64)
+        if similarity == "ncc":
+            s = (s - s.mean(axis=1, keepdims=True)) / s.std(axis=1, keepdims=True)
+            t = (t - t.mean()) / t.std()
+        jac = np.stack([(s[1 + 2 * i] - s[2 + 2 * i]) / (2 * h[i]) for i in range(6)], axis=1)
+        jtj, g = jac.T @ jac, jac.T @ (s[0] - t)
+        d = np.sqrt(np.diag(jtj))
+        for k, damping in enumerate((0.1 * mu, mu, 10 * mu, 100 * mu)):
+            step = np.linalg.solve(jtj / np.outer(d, d) + damping * np.eye(6), g / d) / d
+            assert trials[k][0] == pytest.approx(damping)
+            np.testing.assert_allclose(trials[k][1], p - step, rtol=0, atol=1e-9)
+
+
+def test_lm_forward_differences_and_step_tolerance(pair):
+    problem = _level_problem(pair, "ncc")
+    z = np.concatenate([pair.params[:3], np.zeros(3)]) + np.array([0.03, -0.02, 0.02, 1.5, -1.0,
+                                                                  0.8])
+    c = problem.cost(z)
+    tight = mrf.refine_many(problem, [(z, c)], 10, "central", 0.0)[0]
+    loose = mrf.refine_many(problem, [(z, c)], 10, "central", 0.5)[0]
+    forward = mrf.refine_many(problem, [(z, c)], 10, "forward", 0.05)[0]
+    assert tight[2] == 10 and loose[2] < tight[2]  # a coarser tolerance stops sooner
+    for _, cost, _ in (tight, loose, forward):
+        assert cost < c
+    with pytest.raises(ValueError, match="jacobian"):
+        mrf.refine_many(problem, [(z, c)], 2, "backward")
+    for bad in ({"jacobian": "backward"}, {"step_tolerance": -1.0}):
+        with pytest.raises(ValueError, match="level 1"):
+            mrf.SearchSettings("x", 5, 0.1, (mrf.LevelSettings(4, 0.1, 1.0, **bad),)).check()
+
+
 def test_a_level_screens_or_runs_the_mrf_not_both(pair):
     both = mrf.SearchSettings("x", 5, 0.1, (mrf.LevelSettings(
         4, 0.1, 1.0, max_iterations=5, global_candidates=64),))

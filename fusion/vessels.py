@@ -41,6 +41,7 @@ from calib.io import FileFormatError
 __all__ = [
     "VesselSegmentation",
     "check_same_geometry",
+    "check_scalar_volume",
     "dice",
     "load_mask",
     "vesselness",
@@ -122,7 +123,9 @@ def load_mask(path, reference: sitk.Image | None = None, name: str = "mask") -> 
     return out
 
 
-def _as_scalar_volume(image, name: str) -> sitk.Image:
+def check_scalar_volume(image, name: str) -> sitk.Image:
+    """``image`` as float32 if it is a finite 3D scalar volume of at least 3 voxels a side,
+    else a one-line ValueError naming ``name``."""
     if not isinstance(image, sitk.Image):
         raise ValueError(f"{name}: expected a SimpleITK image, got {type(image).__name__}")
     if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
@@ -150,7 +153,7 @@ def vesselness(image: sitk.Image, sigmas_mm=(1.0, 2.0, 3.5), bright: bool = True
     ``gamma`` (Frangi's structure-strength constant) defaults to a tenth of
     the image's robust intensity range (0.5th to 99.5th percentile).
     """
-    img = _as_scalar_volume(image, "image")
+    img = check_scalar_volume(image, "image")
     sigmas = [float(s) for s in np.atleast_1d(sigmas_mm)]
     if not sigmas or min(sigmas) <= 0:
         raise ValueError(f"sigmas_mm: expected positive scales in mm, got {sigmas}")
@@ -237,7 +240,7 @@ def ct_liver_mask(ct: sitk.Image, low_hu: float = 80.0, high_hu: float = 400.0,
     back on the CT grid. Good enough to restrict the vesselness to the liver
     on the phantom; pass a real liver mask for patient data.
     """
-    img = _as_scalar_volume(ct, "ct")
+    img = check_scalar_volume(ct, "ct")
     factor = [int(f) for f in np.maximum(np.round(work_spacing_mm / np.array(img.GetSpacing())),
                                          1)]
     small = sitk.BinShrink(img, factor) if any(f > 1 for f in factor) else img
@@ -275,7 +278,7 @@ def segment_ct_vessels(ct: sitk.Image, liver_mask: sitk.Image | None = None,
     99.5th percentile (the enhanced vessels).
     """
     start = time.perf_counter()
-    img = _as_scalar_volume(ct, "ct")
+    img = check_scalar_volume(ct, "ct")
     region = _region_from(liver_mask, img, "liver mask")
     if region is None:
         region = _binary(ct_liver_mask(img), "liver mask")
@@ -336,7 +339,7 @@ def us_tissue_mask(us: sitk.Image, beam_axis: int = 1, smooth_mm: float = 2.0,
     dark, but the beam goes on echoing below it and it is narrow, so vessels
     stay inside the mask.
     """
-    img = _as_scalar_volume(us, "us3d")
+    img = check_scalar_volume(us, "us3d")
     if beam_axis not in (0, 1, 2):
         raise ValueError(f"beam_axis: expected 0, 1 or 2, got {beam_axis!r}")
     factor = [int(f) for f in np.maximum(np.round(work_spacing_mm / np.array(img.GetSpacing())),
@@ -415,7 +418,7 @@ def segment_us_vessels(us: sitk.Image, region_mask: sitk.Image | None = None,
     mask, say) replaces the automatic :func:`us_tissue_mask`.
     """
     start = time.perf_counter()
-    img = _as_scalar_volume(us, "us3d")
+    img = check_scalar_volume(us, "us3d")
     if not 0.0 < dark_fraction < 1.0:
         raise ValueError(f"dark_fraction: expected a value in (0, 1), got {dark_fraction}")
     region = _region_from(region_mask, img, "region mask")

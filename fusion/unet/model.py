@@ -21,12 +21,12 @@ import copy
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import SimpleITK as sitk
 import torch
 
 from calib.io import FileFormatError, atomic_path
 from fusion.cpd.engine import select_device  # the same device rules as the CPD
+from fusion.vessels import check_scalar_volume
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "MODALITIES", "VesselUNet", "default_meta",
            "build_network", "new_model", "save_model", "load_model", "check_volume",
@@ -164,9 +164,4 @@ def check_volume(image, name: str = "volume") -> sitk.Image:
     if image.GetNumberOfComponentsPerPixel() != 1:
         raise ValueError(f"{name}: expected a scalar volume, got "
                          f"{image.GetNumberOfComponentsPerPixel()} components per voxel")
-    if min(image.GetSize()) < 3:
-        raise ValueError(f"{name}: volume of size {image.GetSize()} is too small")
-    out = sitk.Cast(image, sitk.sitkFloat32)
-    if not np.all(np.isfinite(sitk.GetArrayViewFromImage(out))):
-        raise ValueError(f"{name}: contains NaN or infinite voxels")
-    return out
+    return check_scalar_volume(image, name)  # size, float32, finite: as the filter's input

@@ -51,6 +51,10 @@ def _corners(image: sitk.Image) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     return o, o + sp * (size - 1), sp, size
 
 
+def _inside(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    return np.all((points >= low) & (points <= high), axis=1)
+
+
 def cut_field(case, overlap: float) -> VesselField:
     """``case``'s 3D US cut to a box holding ``overlap`` of the CT vessel surface points.
 
@@ -74,8 +78,7 @@ def cut_field(case, overlap: float) -> VesselField:
         return c - half, c + half
 
     def share(scale: float) -> float:
-        a, b = box(scale)
-        return float(np.mean(np.all((tree >= a) & (tree <= b), axis=1)))
+        return float(np.mean(_inside(tree, *box(scale))))
 
     if share(1.0) < overlap:
         raise ValueError(f"overlap: the whole US field holds {share(1.0):.0%} of the CT vessels, "
@@ -89,8 +92,8 @@ def cut_field(case, overlap: float) -> VesselField:
     i1 = np.clip(np.ceil((b - lo) / sp).astype(int), 0, size - 1)
     cut = sitk.RegionOfInterest(case.us3d, [int(v) for v in i1 - i0 + 1], [int(v) for v in i0])
     a, b = lo + i0 * sp, lo + i1 * sp  # the voxels kept
-    seen = np.all((case.landmarks_us3d >= a) & (case.landmarks_us3d <= b), axis=1)
-    return VesselField(us3d=cut, overlap=float(np.mean(np.all((tree >= a) & (tree <= b), axis=1))),
+    seen = _inside(case.landmarks_us3d, a, b)
+    return VesselField(us3d=cut, overlap=float(np.mean(_inside(tree, a, b))),
                        box_mm=np.array([a, b]), landmarks_ct=case.landmarks_ct[seen],
                        landmarks_us3d=case.landmarks_us3d[seen],
                        us3d_from_ct=np.array(case.us3d_from_ct, float))

@@ -243,13 +243,13 @@ def assess(fixed, moving, fixed_from_moving, start, *, sigma2: float, w: float =
                       seconds=time.perf_counter() - t0, check_runs=runs)
 
 
-def _sparse_result(x, y, start, *, w, start_sigma, floor, max_iterations, tolerance,
-                   threads, callback) -> CPDResult:
+def _sparse_result(x, y, start, *, w, start_sigma, floor, sigma_fraction, max_iterations,
+                   tolerance, threads, callback) -> CPDResult:
     """The EM of :func:`register_partial` by :func:`fusion.cpd.sparse.sparse_rigid_cpd`."""
     t0 = time.perf_counter()
     run = sparse_rigid_cpd(x, y, start, w=w, sigma2=start_sigma**2, min_sigma=floor,
                            max_iterations=max_iterations, tolerance=tolerance,
-                           sigma_fraction=SIGMA_FRACTION, threads=threads, callback=callback)
+                           sigma_fraction=sigma_fraction, threads=threads, callback=callback)
     return CPDResult(
         fixed_from_moving=run.fixed_from_moving, scale=1.0, sigma2=run.sigma2,
         iterations=run.iterations, seconds=time.perf_counter() - t0, method="partial",
@@ -311,6 +311,7 @@ def register_partial(fixed, moving, init=None, *, w: float = 0.1,
     start = tf.as_transform(init, "init")
     if engine == "sparse":
         result = _sparse_result(x, y, start, w=w, start_sigma=start_sigma, floor=floor,
+                                sigma_fraction=min_sigma_fraction,
                                 max_iterations=max_iterations, tolerance=tolerance,
                                 threads=threads, callback=callback)
     else:

@@ -73,7 +73,8 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
                    "(all; --quick 1)")
     p.add_argument("--methods", help="partial protocol: comma-separated methods (default: "
                    "partial, torch and every peer: pycpd, probreg-cpd, probreg-filterreg, "
-                   "probreg-bcpd, open3d-icp, open3d-icp-plane, cpd-pytorch)")
+                   "probreg-bcpd, open3d-icp, open3d-icp-plane, cpd-pytorch; also "
+                   "partial-dense: partial on the former dense engine)")
     p.add_argument("--first-case", type=int, default=0,
                    help="partial protocol: first case index, to split a run (0)")
     p.add_argument("--generators", default="abdomen,coral",

@@ -6,7 +6,12 @@ numpy, torch and SimpleITK), so that the ``usnav`` parsers can offer them as
 nothing.
 """
 
-__all__ = ["SLICE_PRESETS", "SIMILARITIES", "DEFAULT_MAX_MOTION", "FEMUR_SIZES", "FEMUR_STYLES"]
+__all__ = ["SLICE_PRESETS", "SIMILARITIES", "DEFAULT_MAX_MOTION", "FEMUR_SIZES", "FEMUR_STYLES",
+           "PARTIAL_ENGINES"]
+
+# fusion.cpd.partial.ENGINES: the EM engines of register_partial (auto: sparse on the CPU,
+# dense on a GPU; sparse: fusion.cpd.sparse's truncated E-step; dense: the torch EM)
+PARTIAL_ENGINES = ("auto", "sparse", "dense")
 
 # fusion.mrf.PRESETS: the 2D US–3D US searches (see fusion.mrf), paper = seed 003's Algorithm 1
 SLICE_PRESETS = ("paper", "fast")

@@ -23,6 +23,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from calib import transforms as tf
+from fusion.choices import PARTIAL_ENGINES
 from fusion.cpd import CPDResult, rigid_cpd
 from fusion.pointsets import vessel_points
 from fusion.vessels import segment_ct_vessels, segment_us_vessels
@@ -70,7 +71,7 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
                      method: str = "torch", init=None, seed: int = 0, device="auto",
                      callback=None, ct_liver_mask: sitk.Image | None = None,
                      segmenter: str = "vesselness", models: dict | None = None,
-                     **cpd_options) -> VesselRegistration:
+                     engine: str = "auto", **cpd_options) -> VesselRegistration:
     """Segment (unless masks are given), sample ``points`` per surface, and run rigid CPD.
 
     ``segmenter``: ``"vesselness"`` (:mod:`fusion.vessels`) or ``"unet"``
@@ -83,12 +84,19 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
     ``"partial"`` (:func:`fusion.cpd.partial.register_partial`: for partly
     overlapping sets, with a confidence in ``cpd.confidence``; it registers
     the US points onto the CT ones, so ``cpd.fixed_from_moving`` is then
-    ``ct_from_us3d``, while ``us3d_from_ct`` is always the answer).
+    ``ct_from_us3d``, while ``us3d_from_ct`` is always the answer). ``engine``
+    is the partial method's EM engine (``"auto"``, ``"sparse"`` or ``"dense"``,
+    see :func:`~fusion.cpd.partial.register_partial`); the other methods have none.
     """
     times = {}
     t = time.perf_counter()
     if segmenter not in ("vesselness", "unet"):
         raise ValueError(f"segmenter: expected vesselness or unet, got {segmenter!r}")
+    if engine not in PARTIAL_ENGINES:
+        raise ValueError(f"engine: expected one of {', '.join(PARTIAL_ENGINES)}, got {engine!r}")
+    if engine != "auto" and method != "partial":
+        raise ValueError(f"engine: {engine!r} is an engine of method 'partial'; method "
+                         f"{method!r} has none")
     if ct_mask is None and segmenter == "unet":
         ct_mask = _unet_mask(ct, "ct", models, device, ct_liver_mask)
         ct_source = "segmented (U-Net)"
@@ -122,7 +130,7 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
         # lies wholly on the other (most CT vessels are outside the US field).
         start = None if init is None else tf.invert(tf.as_transform(init, "init"))
         result = register_partial(ct_pts, us_pts, start, w=w, seed=rng, device=device,
-                                  callback=callback, **cpd_options)
+                                  engine=engine, callback=callback, **cpd_options)
         us3d_from_ct = tf.invert(result.fixed_from_moving)
     else:
         result = rigid_cpd(us_pts, ct_pts, w=w, method=method, init=init, seed=rng,

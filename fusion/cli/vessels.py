@@ -14,6 +14,8 @@ import json
 import sys
 from pathlib import Path
 
+from fusion.choices import PARTIAL_ENGINES
+
 __all__ = ["add_register_commands"]
 
 
@@ -25,6 +27,10 @@ METHOD_HELP = ("partial (default): rigid CPD for partly overlapping sets: from t
 
 CHECKS_HELP = ("--method partial: check runs from perturbed starts (10 degrees / 10 mm) for "
                "the confidence (4; 0: none)")
+ENGINE_HELP = ("--method partial: its EM engine. auto (default): sparse on the CPU, dense on a "
+               "GPU; sparse: the CPU k-d tree E-step (truncated to the pairs within a few "
+               "sigma, scipy); dense: the torch engine, exact E-step on all the pairs, on "
+               "--device (also on the CPU). Only with --method partial: the others have none")
 
 
 def add_register_commands(sub: argparse._SubParsersAction) -> None:
@@ -46,6 +52,7 @@ def add_register_commands(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--w", type=float, default=0.1, help="CPD outlier weight (0.1)")
     v.add_argument("--method", choices=METHODS, default="partial", help=METHOD_HELP)
     v.add_argument("--checks", type=int, default=4, help=CHECKS_HELP)
+    v.add_argument("--engine", choices=PARTIAL_ENGINES, default="auto", help=ENGINE_HELP)
     v.add_argument("--init", help="start transform us3d_from_ct (.json, .tfm, .txt). Without "
                    "it the robust multi-start runs: 48 rotations with the centroids of the two "
                    "point sets aligned, which is wrong for sets that overlap only partly (the "
@@ -69,6 +76,7 @@ def add_register_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--moving", required=True, help="moving points, mapped onto the fixed ones")
     p.add_argument("--method", choices=METHODS, default="partial", help=METHOD_HELP)
     p.add_argument("--checks", type=int, default=4, help=CHECKS_HELP)
+    p.add_argument("--engine", choices=PARTIAL_ENGINES, default="auto", help=ENGINE_HELP)
     p.add_argument("--scale", action="store_true", help="also estimate an isotropic scale")
     p.add_argument("--w", type=float, default=0.1, help="outlier weight in [0, 1) (0.1)")
     p.add_argument("--init", help="start transform fixed_from_moving (.json, .tfm, .txt)")
@@ -117,6 +125,20 @@ def _check_outputs(args: argparse.Namespace, files: tuple[str, ...], folders=())
             check_output(path, flag, folder=flag in folders)
 
 
+def _check_engine(args: argparse.Namespace) -> None:
+    """``--engine`` other than auto only with ``--method partial``: the others have none."""
+    if args.engine != "auto" and args.method != "partial":
+        raise ValueError(f"--engine {args.engine}: only with --method partial; --method "
+                         f"{args.method} has no engines")
+
+
+def _engine_used(args: argparse.Namespace) -> str | None:
+    """The engine ``register_partial`` ran for ``--engine`` on ``--device`` (None: not partial)."""
+    from fusion.cpd.partial import _engine
+
+    return _engine(args.engine, args.device) if args.method == "partial" else None
+
+
 def _progress(quiet: bool):
     if quiet:
         return None
@@ -137,6 +159,7 @@ def _register_vessels(args: argparse.Namespace) -> int:
     from fusion.vessels import dice, load_mask
 
     _check_outputs(args, ("--out", "--transform-out"), ("--points-out",))
+    _check_engine(args)
     ct = _read_volume(args.ct, "CT")
     us = _read_volume(args.us3d, "3D US")
     ct_mask = load_mask(args.ct_mask, ct, "CT vessel mask") if args.ct_mask else None
@@ -163,9 +186,10 @@ def _register_vessels(args: argparse.Namespace) -> int:
         reg = register_vessels(ct, us, ct_mask, us_mask, points=args.points, w=args.w,
                                method=args.method, init=init, seed=args.seed,
                                device=args.device, ct_liver_mask=liver,
-                               segmenter=args.segmenter, models=models,
+                               segmenter=args.segmenter, models=models, engine=args.engine,
                                **({"checks": args.checks} if args.method == "partial" else {}))
     summary = reg.summary()
+    summary["cpd"]["engine"] = _engine_used(args)
     summary["ct"] = str(args.ct)
     summary["us3d"] = str(args.us3d)
     for key, mask in (("ct", reg.ct_mask), ("us", reg.us_mask)):
@@ -242,6 +266,7 @@ def _register_points(args: argparse.Namespace) -> int:
     from fusion.pointsets import read_points, write_points
 
     _check_outputs(args, ("--out", "--transform-out", "--moved-out"))
+    _check_engine(args)
     with about_flag("--fixed"):
         fixed = read_points(args.fixed)
     with about_flag("--moving"):
@@ -256,7 +281,7 @@ def _register_points(args: argparse.Namespace) -> int:
         from fusion.cpd.partial import register_partial
 
         result = register_partial(fixed, moving, init, w=args.w, starts=args.starts,
-                                  checks=args.checks,
+                                  checks=args.checks, engine=args.engine,
                                   max_iterations=args.max_iterations, tolerance=args.tolerance,
                                   device=args.device, seed=args.seed,
                                   callback=_progress(args.quiet))
@@ -266,6 +291,7 @@ def _register_points(args: argparse.Namespace) -> int:
                            tolerance=args.tolerance, device=args.device, seed=args.seed,
                            callback=_progress(args.quiet))
     doc = result.to_dict()
+    doc["engine"] = _engine_used(args)
     doc["fixed"] = str(args.fixed)
     doc["moving"] = str(args.moving)
     doc["transforms"] = {"fixed_from_moving": {"matrix": result.fixed_from_moving.tolist(),
@@ -276,7 +302,8 @@ def _register_points(args: argparse.Namespace) -> int:
                             rigid=not args.scale)
     if args.moved_out:
         write_points(args.moved_out, apply(result.fixed_from_moving, moving))
-    print(f"fixed_from_moving by {result.method} CPD: {result.iterations} iterations, "
+    engine = f" ({doc['engine']} engine)" if doc["engine"] else ""
+    print(f"fixed_from_moving by {result.method} CPD{engine}: {result.iterations} iterations, "
           f"sigma2 {result.sigma2:.4g} mm², scale {result.scale:.6g}, start {result.start}, "
           f"{result.seconds:.2f} s{'' if result.converged else ' (not converged)'}")
     _say_confidence(result, init is None)

@@ -68,6 +68,7 @@ import numpy as np
 
 from calib import transforms as tf
 from calib.registration import check_point_configuration
+from fusion.choices import PARTIAL_ENGINES
 from fusion.cpd.engine import select_device
 from fusion.cpd.registration import CPDResult, _spacing, _subset, cpd_log_likelihood, rigid_cpd
 from fusion.cpd.sparse import SparseEM, sparse_rigid_cpd
@@ -84,7 +85,7 @@ LL_MARGIN = 0.003        # log-likelihood per fixed point within which two fits 
 MIN_INLIERS = 0.8        # smallest fraction of moving points within 3 σ of a fixed point
 AGREE_DEG, AGREE_MM = 2.0, 2.0     # a check run this close to the result at σ's floor stops
 CHECK_COARSE = (400, 200)          # the coarse stage's subsets in a check run (sparse engine)
-ENGINES = ("auto", "sparse", "dense")
+ENGINES = PARTIAL_ENGINES  # auto, sparse, dense (the parsers read them from fusion.choices)
 CENTROID_NOTE = ("no start given: the multi-start aligns the centroids of the two sets, which "
                  "is wrong for sets that overlap only partly (give a start, --init)")
 # Rotation axes and shift directions of the check runs (cube corners, then its faces).

@@ -263,17 +263,17 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
     """Screen the prior box, then refine the best few; (hypotheses, candidates, LM steps).
 
     ``global_candidates`` scrambled Sobol points (I. M. Sobol', USSR Comput.
-    Math. Math. Phys. 7(4), 1967; ``scipy.stats.qmc``) fill the box of
+    Math. Math. Phys. 7(4), 1967; :mod:`fusion.mrf.sobol`) fill the box of
     ``half_width`` around the start parameters; the ``global_keep`` best and
     the start itself each get ``refine_iterations`` Levenberg–Marquardt steps
     (:func:`refine_level`). The hypotheses come back as ``(z, cost)``, lowest
     cost first; the start is among them where its own cost is finite, so the
     best is never worse than ``z``.
     """
-    from scipy.stats import qmc
+    from fusion.mrf.sobol import scrambled_sobol
 
     m = max(1, int(round(math.log2(level.global_candidates))))
-    u = qmc.Sobol(6, scramble=True, seed=rng).random_base2(m) * 2.0 - 1.0
+    u = scrambled_sobol(6, m, rng) * 2.0 - 1.0
     start = problem.params(np.asarray(z)[None])[0]
     cand = search_from_params(start[None] + u * np.asarray(half_width)[None], problem.centre,
                               problem.anchor)

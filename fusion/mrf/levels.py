@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion import slicing
-from fusion.mrf import local_ncc
+from fusion.mrf import lm_steps, local_ncc
 from fusion.mrf.settings import MAX_LABELS, LevelSettings
 
 __all__ = [
@@ -307,12 +307,18 @@ def refine_many(problem: _Problem, seeds, iterations: int, jacobian: str = "cent
     Each hypothesis takes the same steps as alone; the slices of all of them
     are sampled together, one batch for the probes and one for the trial
     steps per iteration, instead of two small batches per hypothesis.
-    ``jacobian``: ``"central"`` differences (12 probe slices a step) or
-    ``"forward"`` (6). A hypothesis stops once its accepted step moves no
-    parameter by more than ``tolerance`` of its difference step ``h``.
+    ``jacobian``: ``"central"`` differences (12 probe slices a step),
+    ``"forward"`` (6) or ``"analytic"`` (the volume's gradient and the chain
+    rule, :mod:`fusion.mrf.jacobian`: one 4-channel sample a pixel; local NCC
+    keeps central differences). A hypothesis stops once its accepted step
+    moves no parameter by more than ``tolerance`` of its difference step ``h``.
     """
-    if jacobian not in ("central", "forward"):
-        raise ValueError(f"jacobian: expected 'central' or 'forward', got {jacobian!r}")
+    if jacobian not in ("central", "forward", "analytic"):
+        raise ValueError(f"jacobian: expected 'central', 'forward' or 'analytic', got "
+                         f"{jacobian!r}")
+    analytic = jacobian == "analytic" and problem.similarity != "lncc"
+    if jacobian == "analytic" and not analytic:
+        jacobian = "central"
     paras = [np.asarray(p, dtype=np.float64).copy() for p, _ in seeds]
     costs = [float(c) for _, c in seeds]
     mus = [1e-3] * len(seeds)
@@ -335,18 +341,8 @@ def refine_many(problem: _Problem, seeds, iterations: int, jacobian: str = "cent
             break
         for j in active:
             steps[j] = step_count
-        probe = np.concatenate([paras[j][None] + offsets for j in active])
-        values, inside = slicing.sample_slices(problem.volume, problem.params(probe),
-                                               problem.points, "zeros")
-        if problem.similarity == "lncc":
-            found = [_lm_trials_lncc(problem, paras[j], values[rows * a:rows * (a + 1)],
-                                     inside[rows * a:rows * (a + 1)], h, mus[j])
-                     for a, j in enumerate(active)]
-        else:  # every hypothesis' step in one batch of array operations
-            found = _lm_trials_batch(problem, [paras[j] for j in active],
-                                     values.reshape(len(active), rows, -1),
-                                     inside.reshape(len(active), rows, -1), h,
-                                     [mus[j] for j in active])
+        found = lm_steps.trials(problem, [paras[j] for j in active],
+                                [mus[j] for j in active], analytic, offsets, h)
         stepping, trial_rows = [], []
         for j, trials in zip(active, found, strict=True):
             if trials is not None:
@@ -370,83 +366,3 @@ def refine_many(problem: _Problem, seeds, iterations: int, jacobian: str = "cent
             still.append(j)
         active = still
     return [(paras[j], costs[j], steps[j]) for j in range(len(seeds))]
-
-
-def _damped_steps(paras, jtj, g, mus) -> list[list[tuple[float, np.ndarray]]]:
-    """The four trial steps ``(μ, para)`` per hypothesis from ``JᵀJ`` (A, 6, 6) and ``Jᵀr``.
-
-    The normal equations are scaled by the diagonal of ``JᵀJ`` (Marquardt's
-    scaling) and damped by ``μ/10, μ, 10μ, 100μ``.
-    """
-    scale = np.sqrt(np.maximum(np.diagonal(jtj, axis1=1, axis2=2), 1e-30))  # (A, 6)
-    a = jtj / (scale[:, :, None] * scale[:, None, :])
-    b = g / scale
-    damping = np.asarray(mus, dtype=np.float64)[:, None] * np.array([0.1, 1.0, 10.0, 100.0])
-    steps = np.linalg.solve(a[:, None] + damping[..., None, None] * np.eye(6),
-                            np.broadcast_to(b[:, None, :, None], damping.shape + (6, 1)))
-    moved = np.asarray(paras)[:, None] - steps[..., 0] / scale[:, None]  # (A, 4, 6)
-    return [[(float(m), p) for m, p in zip(dm, pm, strict=True)]
-            for dm, pm in zip(damping, moved, strict=True)]
-
-
-def _lm_trials_batch(problem: _Problem, paras, values, inside, h, mus):
-    """The trial steps ``[(μ, para)]`` of one LM iteration for SSD and NCC, per hypothesis.
-
-    Returns one list per hypothesis, or None where too few pixels stay inside (it stops).
-
-    ``values`` and ``inside`` are (A, rows, P): each hypothesis' probe slices.
-    The pixels used are those inside the volume in all of a hypothesis' probes;
-    outside them every term is zero, so the sums equal those over the pixels kept.
-    """
-    mask = inside.all(axis=1)  # (A, P)
-    n = mask.sum(axis=1)
-    enough = n >= max(16, problem.min_overlap * len(problem.points))
-    out: list = [None] * len(paras)
-    if not enough.any():
-        return out
-    sel = np.flatnonzero(enough)
-    w = mask[sel].astype(np.float64)
-    nn = n[sel].astype(np.float64)
-    s = values[sel].astype(np.float64) * w[:, None]
-    t = problem.target.astype(np.float64)[None] * w
-    if problem.similarity == "ncc":  # standardised over each hypothesis' own pixels
-        s = (s - (s.sum(axis=2) / nn[:, None])[..., None]) * w[:, None]
-        s /= np.maximum(np.sqrt((s * s).sum(axis=2) / nn[:, None]), 1e-12)[..., None]
-        t = (t - (t.sum(axis=1) / nn)[:, None]) * w
-        t /= np.maximum(np.sqrt((t * t).sum(axis=1) / nn), 1e-12)[:, None]
-    r = s[:, 0] - t  # (A, P), zero outside the pixels kept
-    if s.shape[1] == 13:  # central differences
-        jac = (s[:, 1::2] - s[:, 2::2]) / (2.0 * h[None, :, None])  # (A, 6, P)
-    else:
-        jac = (s[:, 1:] - s[:, :1]) / h[None, :, None]
-    jtj = jac @ jac.transpose(0, 2, 1)
-    g = (jac @ r[..., None])[..., 0]
-    steps = _damped_steps([paras[i] for i in sel], jtj, g, [mus[i] for i in sel])
-    for i, trial in zip(sel, steps, strict=True):
-        out[i] = trial
-    return out
-
-
-def _lm_trials_lncc(problem: _Problem, para, values, inside, h, mu):
-    """The trial steps ``[(μ, para)]`` of one LM iteration on local NCC (None: stop).
-
-    ``values`` and ``inside`` hold the slice at ``para`` and then, per parameter,
-    the slices at ``+h`` and ``−h`` (central differences) or at ``+h`` only
-    (forward differences); the residual runs over the whole patches, each standardised.
-    """
-    k = local_ncc.PATCH
-    whole = inside.reshape(len(inside), -1, k).all(axis=(0, 2))
-    if whole.sum() < max(2, problem.min_overlap * len(whole)):
-        return None
-    s, _ = local_ncc.standardise_patches(
-        values.reshape(len(values), -1, k)[:, whole].astype(np.float64))
-    target, t_var = local_ncc.standardise_patches(
-        problem.target.reshape(-1, k)[whole].astype(np.float64))
-    s = (s * (t_var > 1e-6)[None, :, None]).reshape(len(s), -1)
-    target = (target * (t_var > 1e-6)[:, None]).reshape(-1)
-    r = s[0] - target
-    if len(s) == 13:  # central differences
-        jac = (s[1::2] - s[2::2]) / (2.0 * h[:, None])  # (6, P)
-    else:
-        jac = (s[1:] - s[0]) / h[:, None]
-    return _damped_steps([para], (jac @ jac.T)[None], (jac @ r)[None], [mu])[0]

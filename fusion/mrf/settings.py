@@ -50,8 +50,9 @@ class LevelSettings:
     ``keep``: hypotheses this level hands to the next, the best by its cost
     (1 = a single search path, as the paper); those the last level keeps are
     judged by the similarity on every fan pixel at full resolution.
-    ``jacobian``: the Levenberg–Marquardt steps' differences, ``"central"``
-    (12 probe slices a step) or ``"forward"`` (6); ``step_tolerance``: a
+    ``jacobian``: the Levenberg–Marquardt steps' Jacobian, ``"central"``
+    differences (12 probe slices a step), ``"forward"`` (6) or ``"analytic"``
+    (the volume's gradient, :mod:`fusion.mrf.jacobian`); ``step_tolerance``: a
     hypothesis stops once a step moves no parameter by more than this fraction
     of its difference step (half a voxel in translation, as much at the image's
     mean radius in rotation).
@@ -135,9 +136,9 @@ class SearchSettings:
             if lv.global_candidates < 0 or lv.global_keep < 1 or lv.keep < 1:
                 raise ValueError(f"{where}: global_candidates must be ≥ 0, global_keep and "
                                  "keep ≥ 1")
-            if lv.jacobian not in ("central", "forward"):
-                raise ValueError(f"{where}: jacobian must be 'central' or 'forward', got "
-                                 f"{lv.jacobian!r}")
+            if lv.jacobian not in ("central", "forward", "analytic"):
+                raise ValueError(f"{where}: jacobian must be 'central', 'forward' or "
+                                 f"'analytic', got {lv.jacobian!r}")
             if not (math.isfinite(lv.step_tolerance) and lv.step_tolerance >= 0):
                 raise ValueError(f"{where}: step_tolerance must be a non-negative number, "
                                  f"got {lv.step_tolerance}")
@@ -154,13 +155,17 @@ _SEARCHES = {  # labels k, shrink λ and the levels of each preset
               "levels": tuple(LevelSettings(f, r, t, max_iterations=200, patience=30)
                               for f, r, t in _PAPER_RADII)},
     "fast": {"labels": 5, "shrink": 0.1,
+             # the coarse levels' LM steps take the Jacobian from the volume's gradient
+             # (§V-B: 39 of 45 against 35 with central differences, 0.64 s against 0.94 s
+             # in one sitting); the full level keeps central differences, since its
+             # gradient would cost 0.26 s and 350 MB at seed 003's size for 0.06 s saved
              "levels": (LevelSettings(8, 0.2, 5.0, max_iterations=0, pixels=800,
                                       refine_iterations=10, global_candidates=4096,
-                                      global_keep=32, keep=8),
+                                      global_keep=32, keep=8, jacobian="analytic"),
                         LevelSettings(4, 0.2, 5.0, max_iterations=0, pixels=2000,
-                                      refine_iterations=10, keep=3),
+                                      refine_iterations=10, keep=3, jacobian="analytic"),
                         LevelSettings(2, 0.15, 3.0, max_iterations=0, pixels=2000,
-                                      refine_iterations=10, keep=2),
+                                      refine_iterations=10, keep=2, jacobian="analytic"),
                         LevelSettings(1, 0.1, 1.0, max_iterations=0, pixels=8000,
                                       refine_iterations=10, keep=2)),
              # judged on every fan pixel: on the 45 §V-B registrations a 40,000-pixel

@@ -222,7 +222,7 @@ def test_batched_lm_step_is_each_hypothesis_own_step_on_its_own_pixels(pair, sim
     """The batch of Levenberg–Marquardt steps equals, per hypothesis, the step computed
     directly on the pixels that stay inside the volume in all its probes (its own mask)."""
     from fusion import slicing
-    from fusion.mrf.levels import _lm_trials_batch
+    from fusion.mrf.lm_steps import _lm_trials_batch
 
     problem = _level_problem(pair, similarity)
     z0 = np.concatenate([pair.params[:3], np.zeros(3)])

@@ -1,0 +1,139 @@
+"""The LM steps' Jacobian from the volume's gradient (fusion.mrf.jacobian, lm_steps)."""
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+import torch
+
+from fusion import mrf, slicing
+from fusion.mrf import jacobian, lm_steps, local_ncc
+from fusion.mrf.levels import _Problem
+from fusion.phantoms.slice_pairs import make_synthetic_pair
+
+torch.set_num_threads(1)
+
+
+def _linear_level():
+    """A volume whose voxels are an affine function of the physical point (tilted, anisotropic)."""
+    size, spacing = (40, 36, 30), (0.7, 0.9, 1.3)
+    img = sitk.Image(list(size), sitk.sitkFloat32)
+    img.SetSpacing(spacing)
+    img.SetOrigin((-14.0, -16.0, -19.0))
+    c, s = np.cos(0.3), np.sin(0.3)
+    img.SetDirection((c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0))
+    k, j, i = np.meshgrid(*(np.arange(n) for n in size[::-1]), indexing="ij")
+    index = np.stack([i, j, k], axis=-1).reshape(-1, 3).astype(np.float64)
+    direction = np.array(img.GetDirection()).reshape(3, 3)
+    physical = np.array(img.GetOrigin()) + (index * spacing) @ direction.T
+    slope = np.array([1.5, -2.0, 0.8])
+    arr = (physical @ slope + 50.0).reshape(size[::-1]).astype(np.float32)
+    volume = sitk.GetImageFromArray(arr)
+    volume.CopyInformation(img)
+    return slicing.volume_level(volume, "cpu"), slope
+
+
+def _points():
+    u, v = np.meshgrid(np.linspace(-6.0, 6.0, 9), np.linspace(-5.0, 5.0, 7))
+    return np.column_stack([u.ravel(), v.ravel()])
+
+
+def test_gradient_volume_is_central_differences_in_normalised_units():
+    rng = np.random.default_rng(0)
+    arr = rng.normal(size=(5, 6, 7)).astype(np.float32)
+    volume = sitk.GetImageFromArray(arr)
+    volume.SetSpacing((0.5, 2.0, 3.0))
+    level = slicing.volume_level(volume, "cpu")
+    g = jacobian.gradient_volume(level)[0].numpy()
+    np.testing.assert_array_equal(g[0], arr)
+    for channel, axis in ((1, 2), (2, 1), (3, 0)):  # normalised x, y, z = array axes 2, 1, 0
+        expected = np.gradient(arr.astype(np.float64), axis=axis) * (arr.shape[axis] - 1) / 2
+        np.testing.assert_allclose(g[channel], expected, rtol=1e-6, atol=1e-5)
+    assert jacobian.gradient_volume(level) is jacobian.gradient_volume(level)  # built once
+
+
+def test_chain_rule_gives_the_exact_derivative_on_an_affine_volume():
+    """On an affine field trilinear sampling is exact, so the analytic derivative of every pixel's
+    value equals the change of a·p under each parameter (checked by central differences)."""
+    level, slope = _linear_level()
+    pts = _points()
+    params = np.array([[0.1, -0.2, 0.15, 1.0, -2.0, 0.5], [-0.05, 0.1, 0.3, -1.5, 0.5, 2.0]])
+    values, grads, inside = jacobian.sample_with_gradient(level, params, pts)
+    assert inside.all()
+    dv = jacobian.residual_derivatives(grads, jacobian.map_derivatives(level, params,
+                                                                       lambda p: p), pts)
+    q = np.column_stack([pts, np.zeros(len(pts)), np.ones(len(pts))])
+    for b, p in enumerate(params):
+        m = slicing.matrices_from_params(p[None])[0]
+        np.testing.assert_allclose(values[b], (q @ np.linalg.inv(m).T)[:, :3] @ slope + 50.0,
+                                   rtol=0, atol=1e-3)
+        for k in range(6):
+            e = np.zeros(6)
+            e[k] = 1e-5
+            plus, minus = (np.linalg.inv(slicing.matrices_from_params((p + d)[None])[0])
+                           for d in (e, -e))
+            exact = ((q @ plus.T)[:, :3] - (q @ minus.T)[:, :3]) @ slope / 2e-5
+            np.testing.assert_allclose(dv[b, k], exact, rtol=1e-4, atol=1e-3 * np.abs(
+                exact).max())
+
+
+@pytest.mark.parametrize("similarity", ["ssd", "ncc"])
+def test_analytic_system_equals_the_differences_where_both_are_exact(similarity):
+    """On the affine volume the probes' differences are exact too (up to float32), so the
+    residuals and Jacobian from the gradient equal those from central differences, NCC's
+    standardisation included."""
+    level, _ = _linear_level()
+    pts = _points()
+    target = np.random.default_rng(1).normal(50.0, 10.0, len(pts))
+    problem = _Problem(level, pts, target, similarity, 0.25, np.full(6, -np.inf),
+                       np.full(6, np.inf), np.zeros(3), np.zeros(3))
+    zs = np.array([[0.1, -0.2, 0.15, 1.0, -2.0, 0.5], [-0.05, 0.1, 0.3, -1.5, 0.5, 2.0]])
+    h = np.array([2e-3] * 3 + [2e-2] * 3)
+    offsets = np.zeros((13, 6))
+    for i in range(6):
+        offsets[1 + 2 * i, i], offsets[2 + 2 * i, i] = h[i], -h[i]
+    values, inside = slicing.sample_slices(level, (zs[:, None] + offsets).reshape(-1, 6), pts,
+                                           "zeros")
+    sel_c, r_c, jac_c = lm_steps.difference_system(problem, values.reshape(2, 13, -1),
+                                                   inside.reshape(2, 13, -1), h)
+    values, grads, inside = jacobian.sample_with_gradient(level, zs, pts)
+    dv = jacobian.residual_derivatives(grads, jacobian.map_derivatives(level, zs, lambda p: p),
+                                       pts)
+    sel_a, r_a, jac_a = lm_steps.analytic_system(problem, values, dv, inside)
+    np.testing.assert_array_equal(sel_a, sel_c)
+    np.testing.assert_allclose(r_a, r_c, rtol=0, atol=1e-5 * np.abs(r_c).max())
+    # per parameter (rad and mm differ); NCC's translation columns vanish on an affine field
+    # (a shift only adds a constant, which the standardisation removes)
+    scale = np.maximum(np.abs(jac_c).max(axis=2, keepdims=True), 1e-2 * np.abs(jac_c).max())
+    np.testing.assert_allclose(jac_a / scale, jac_c / scale, rtol=0, atol=1e-2)  # float32
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return make_synthetic_pair(4)
+
+
+def test_analytic_refinement_reaches_the_truth_and_local_ncc_keeps_differences(pair):
+    level = slicing.volume_pyramid(pair.us3d, (2,), "cpu")[0]
+    pixels, sp, fan = slicing.check_image(pair.us2d, pair.spacing, pair.fan)
+    img = slicing.image_pyramid(pixels, sp, fan, (2,))[0]
+    idx = np.flatnonzero(img.mask.reshape(-1))[::3]
+    centre = np.append(img.points(idx).mean(axis=0), 0.0)
+    bound = np.array([0.3] * 3 + [30.0] * 3)
+    problem = _Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], "ncc",
+                       slicing.MIN_OVERLAP, pair.params - bound, pair.params + bound, centre,
+                       mrf.search_frame(pair.params, centre))
+    truth = np.concatenate([pair.params[:3], np.zeros(3)])
+    z = truth + np.array([0.04, -0.03, 0.03, 2.0, -1.5, 1.0])
+    c = problem.cost(z)
+    z_a, c_a, _ = mrf.refine_many(problem, [(z, c)], 15, "analytic")[0]
+    assert c_a < c
+    assert np.abs(z_a[:3] - truth[:3]).max() < 0.01 and np.abs(z_a[3:]).max() < 0.5
+    # local NCC has no analytic form here: "analytic" takes its central differences
+    idx = local_ncc.patch_indices(img.mask, 40, np.random.default_rng(0)).reshape(-1)
+    lncc = _Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], "lncc",
+                    slicing.MIN_OVERLAP, problem.lo, problem.hi, centre, problem.anchor)
+    c = lncc.cost(z)
+    central = mrf.refine_many(lncc, [(z, c)], 3, "central")[0]
+    fallback = mrf.refine_many(lncc, [(z, c)], 3, "analytic")[0]
+    assert central[1] < c
+    np.testing.assert_array_equal(central[0], fallback[0])

@@ -14,15 +14,16 @@ Parameterisations:
   scipy; ``scalar_first=True`` gives ``(w, x, y, z)``.
 
 Rotation-vector and quaternion arithmetic goes through
-:class:`scipy.spatial.transform.Rotation`; the Euler order is written here
-because scipy's intrinsic/extrinsic sequences need care to match ITK's, and a
-test checks the result against SimpleITK itself.
+:class:`scipy.spatial.transform.Rotation`, imported inside those functions:
+the Euler path (every registration) then loads no SciPy, whose import costs a
+few hundred milliseconds of a command's start (issue 21). The Euler order is
+written here because scipy's intrinsic/extrinsic sequences need care to match
+ITK's, and a test checks the result against SimpleITK itself.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = [
     "as_points",
@@ -238,6 +239,8 @@ def transform_from_rotvec(pose) -> np.ndarray:
     Units are whatever the pose uses for ``x, y, z``; a UR controller's pose is
     in metres, so scale by 1000 for usnav's millimetres.
     """
+    from scipy.spatial.transform import Rotation
+
     p = np.asarray(pose, dtype=np.float64).reshape(-1)
     if p.shape != (6,):
         raise ValueError(f"pose: expected 6 values [x, y, z, rx, ry, rz], got {p.shape[0]}")
@@ -246,12 +249,16 @@ def transform_from_rotvec(pose) -> np.ndarray:
 
 def rotvec_from_transform(transform) -> np.ndarray:
     """Pose ``[x, y, z, rx, ry, rz]`` (rotation vector, angle in [0, π]) of a rigid 4×4."""
+    from scipy.spatial.transform import Rotation
+
     m = check_rigid(transform)
     return np.concatenate([m[:3, 3], Rotation.from_matrix(m[:3, :3]).as_rotvec()])
 
 
 def transform_from_quaternion(quaternion, translation=None, scalar_first: bool = False):
     """4×4 from a quaternion (normalised here) and an optional translation."""
+    from scipy.spatial.transform import Rotation
+
     q = np.asarray(quaternion, dtype=np.float64).reshape(-1)
     if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-12:
         raise ValueError(f"quaternion: expected 4 finite values, not all zero, got {q.tolist()}")
@@ -261,6 +268,8 @@ def transform_from_quaternion(quaternion, translation=None, scalar_first: bool =
 
 def quaternion_from_transform(transform, scalar_first: bool = False) -> np.ndarray:
     """Unit quaternion of a rigid 4×4's rotation, with a non-negative scalar part."""
+    from scipy.spatial.transform import Rotation
+
     m = check_rigid(transform)
     q = Rotation.from_matrix(m[:3, :3]).as_quat(canonical=True, scalar_first=scalar_first)
     return q
@@ -268,6 +277,8 @@ def quaternion_from_transform(transform, scalar_first: bool = False) -> np.ndarr
 
 def rotation_error(a, b) -> float:
     """Angle (radians) of the relative rotation ``R_a @ R_bᵀ``; 0 when equal."""
+    from scipy.spatial.transform import Rotation
+
     ra = np.asarray(a, dtype=np.float64)[:3, :3]
     rb = np.asarray(b, dtype=np.float64)[:3, :3]
     rel = ra @ rb.T

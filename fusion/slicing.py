@@ -47,7 +47,8 @@ from dataclasses import dataclass
 import numpy as np
 import SimpleITK as sitk
 import torch
-from scipy import ndimage
+
+from fusion import image_filters
 
 __all__ = ["MIN_OVERLAP", "PYRAMID_FACTORS", "VolumeLevel", "ImageLevel", "resolve_device",
            "matrices_from_params", "check_volume", "check_image", "volume_level",
@@ -329,15 +330,12 @@ def image_pyramid(pixels, spacing, mask=None, factors=PYRAMID_FACTORS,
             levels.append(ImageLevel(arr, m, sp, (0.0, 0.0), 1))
             continue
         sigma = (sig_mm[1] / sp[1], sig_mm[0] / sp[0])  # (rows, cols) in pixels
-        w = ndimage.gaussian_filter(m.astype(np.float32), sigma, mode="constant")
-        num = ndimage.gaussian_filter(np.where(m, arr, 0.0).astype(np.float32), sigma,
-                                      mode="constant")
         rows, cols = max(arr.shape[0] // f, 2), max(arr.shape[1] // f, 2)
         rr = f * np.arange(rows) + (f - 1) / 2.0
         cc = f * np.arange(cols) + (f - 1) / 2.0
-        grid = np.meshgrid(rr, cc, indexing="ij")
-        w_c = ndimage.map_coordinates(w, grid, order=1, mode="nearest")
-        n_c = ndimage.map_coordinates(num, grid, order=1, mode="nearest")
+        # the fan's weight and the masked pixels, smoothed (zeros outside) and read at the centres
+        w_c, n_c = image_filters.smooth_and_sample(
+            np.stack([m, np.where(m, arr, 0.0)]).astype(np.float32), sigma, rr, cc)
         inside = w_c >= 0.5
         coarse = np.where(inside, n_c / np.maximum(w_c, 1e-6), 0.0).astype(np.float32)
         if not inside.any():

@@ -21,7 +21,6 @@ import math
 
 import numpy as np
 import torch
-from scipy import ndimage
 
 from fusion import slicing
 
@@ -35,6 +34,8 @@ _FLAT = 1e-6  # a patch of smaller variance is flat: it says nothing about struc
 def patch_indices(mask: np.ndarray, n_patches: int | None, rng: np.random.Generator
                   ) -> np.ndarray:
     """(n, 9) flat indices of 3 × 3 patches (step 2 pixels) whose samples all lie in ``mask``."""
+    from scipy import ndimage  # here: only lncc needs it, and SciPy is slow to import
+
     rows, cols = mask.shape
     s = STEP_PIXELS
     inner = ndimage.binary_erosion(mask, np.ones((2 * s + 1, 2 * s + 1), bool),

@@ -12,21 +12,47 @@ replicated as ITK's zero-flux Neumann boundary. Only the coarse voxels
 are computed, so the cost is a fraction of one pass over the volume. The
 levels agree with :func:`fusion.slicing.volume_pyramid` to float32 rounding
 (a test compares them).
+
+The scaled Bessel functions ``e^{-t} I_n(t)`` come from Miller's downward
+recurrence of the ratios ``I_n / I_{n-1}``, normalised by ``I_0 + 2 Σ I_n =
+e^t`` (:func:`scaled_bessel_i`; ITK's ``ModifiedBesselI`` recurs downward too
+but normalises by a polynomial fit of ``I_0``, good to about 1e-7).
+``scipy.special.ive`` gives the same to 1e-13, but importing SciPy costs a
+command's start about 0.2 s (issue 21), so the few lines are written here.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import SimpleITK as sitk
 import torch
-from scipy import special
 
 from fusion import slicing
 
-__all__ = ["gaussian_kernel", "build_pyramid"]
+__all__ = ["scaled_bessel_i", "gaussian_kernel", "build_pyramid"]
 
 _MAX_ERROR = 0.01  # DiscreteGaussian's maximumError in fusion.slicing.downsample_volume
 _MAX_WIDTH = 64  # and its maximumKernelWidth
+
+
+def scaled_bessel_i(n_max: int, t: float) -> np.ndarray:
+    """``e^{-t} I_n(t)`` for ``n = 0 … n_max`` and ``t > 0`` (``scipy.special.ive``).
+
+    The ratios ``r_n = I_n / I_{n-1} = t / (2n + t r_{n+1})`` are recurred
+    down from an index far enough above ``n_max`` and the bulk of the
+    sequence (about ``t ± 12√t``) that the start ``r = 0`` no longer matters;
+    the terms are all positive, so nothing cancels and nothing overflows.
+    """
+    start = n_max + int(2 * t + 12 * math.sqrt(t)) + 30
+    ratios = np.empty(start)  # ratios[n - 1] = I_n(t) / I_{n-1}(t)
+    r = 0.0
+    for n in range(start, 0, -1):
+        r = t / (2.0 * n + t * r)
+        ratios[n - 1] = r
+    scaled = np.concatenate([[1.0], np.cumprod(ratios)])  # I_n / I_0
+    return scaled[:n_max + 1] / (1.0 + 2.0 * scaled[1:].sum())
 
 
 def gaussian_kernel(variance: float, max_error: float = _MAX_ERROR,
@@ -35,11 +61,12 @@ def gaussian_kernel(variance: float, max_error: float = _MAX_ERROR,
     t = float(variance)
     if t <= 0:
         return np.ones(1)
-    coeff = [special.ive(0, t), special.ive(1, t)]
+    ive = scaled_bessel_i(max(int(max_width), 2), t)  # the loop reads at most index max_width
+    coeff = [ive[0], ive[1]]
     total = coeff[0] + 2 * coeff[1]
     i = 2
     while total < 1.0 - max_error:
-        coeff.append(special.ive(i, t))
+        coeff.append(ive[i])
         total += 2 * coeff[i]
         if coeff[i] < total * np.finfo(float).eps or len(coeff) > max_width:
             break

@@ -435,8 +435,8 @@ def slice_costs(level: VolumeLevel, params, points, target, similarity: str = "s
     divided by the pixel count, so poses that keep fewer pixels inside are not
     favoured); ``"ncc"``: ``1 − NCC``, for images whose gain differs. A slice
     with fewer than ``min_overlap`` of the points inside costs ``inf`` and is
-    not sampled at all. Returns ``(costs (B,), overlap fraction (B,))``; the
-    sums run in float64.
+    not scored (nor sampled, where many are). Returns ``(costs (B,), overlap
+    fraction (B,))``; the sums run in float64.
     """
     if similarity not in ("ssd", "ncc"):
         raise ValueError(f"similarity: expected 'ssd' or 'ncc', got {similarity!r}")
@@ -458,7 +458,8 @@ def slice_costs(level: VolumeLevel, params, points, target, similarity: str = "s
         keep = torch.nonzero(frac >= min_overlap).reshape(-1)
         if keep.numel() == 0:
             continue
-        if keep.numel() < len(inside):  # (a copy only where some slices are left out)
+        subset = keep.numel() < 0.75 * len(inside)  # else sampling the few extra is cheaper
+        if subset:  # than copying the grid's rows
             grid, inside = _grid_rows(grid, keep), inside[keep]
         s = _trilinear(level, grid, "zeros").masked_fill_(~inside, 0.0).to(torch.float64)
         n, st, stt = (inside.to(torch.float64) @ powers).unbind(dim=1)
@@ -473,7 +474,7 @@ def slice_costs(level: VolumeLevel, params, points, target, similarity: str = "s
             ncc = torch.where(flat, torch.zeros_like(cov), cov / den.clamp_min(1e-300))
             c = 1.0 - ncc
         idx = np.arange(rows.start, rows.stop)[keep.cpu().numpy()]
-        costs[idx] = c.cpu().numpy()
+        costs[idx] = (c if subset else c[keep]).cpu().numpy()
     return costs, overlap
 
 

@@ -15,7 +15,10 @@ samples 4 channels at P pixels instead of 1 channel at 13·P.
 
 The gradient tensor is built on first use and kept as long as the level's
 volume tensor lives (a weak reference), so a service that keeps its
-prepared volume builds it once. No library samples an intensity and its
+prepared volume builds it once. A level too large for that (the full
+resolution of seed 003's volume: 0.26 s and 350 MB) samples the volume at
+the pixel and one voxel either side along each axis instead, which gives the
+same gradient (7 samples a pixel, no tensor to build). No library samples an intensity and its
 gradient on many oblique planes in one batch, hence written here.
 """
 
@@ -28,10 +31,14 @@ import torch
 
 from fusion import slicing
 
-__all__ = ["gradient_volume", "sample_with_gradient", "map_derivatives", "residual_derivatives"]
+__all__ = ["STENCIL_VOXELS", "gradient_volume", "sample_with_gradient", "map_derivatives",
+           "residual_derivatives"]
 
 _GRADIENTS: dict[int, torch.Tensor] = {}  # id of a level's data -> its gradient tensor
 _EPS = 1e-4  # step of the central differences of the (smooth) slice maps
+# larger levels take their gradient by a 7-point stencil instead of a 4-channel tensor (at
+# seed 003's 460 × 375 × 128 the tensor costs 0.26 s and 350 MB to build)
+STENCIL_VOXELS = 8_000_000
 
 
 def _axis_gradient(d: torch.Tensor, axis: int, out: torch.Tensor, scale: float) -> None:
@@ -70,17 +77,37 @@ def sample_with_gradient(level: slicing.VolumeLevel, params, points
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Values (B, P), normalised-coordinate gradients (B, P, 3) and inside mask (B, P).
 
-    Points outside the volume read 0 (and a zero gradient); the mask says which.
+    A level of up to ``STENCIL_VOXELS`` voxels samples its gradient tensor
+    (:func:`gradient_volume`); a larger one samples the volume itself at the
+    point and one voxel either side along each axis, which is the same
+    gradient (trilinear interpolation commutes with a shift by whole voxels)
+    except within a voxel of the faces (where the stencil reads the face's
+    voxels), without building a tensor four times the volume. Points outside
+    the volume read 0 (the stencil: the nearest face voxel); the mask says which.
     """
-    data = gradient_volume(level)
+    stencil = level.data[0, 0].numel() > STENCIL_VOXELS
+    data = level.data if stencil else gradient_volume(level)
+    if stencil:
+        steps = torch.zeros((7, 3), dtype=torch.float32, device=level.device)
+        for axis, n in enumerate(level.size):  # normalised x, y, z = the size's order
+            steps[1 + 2 * axis, axis], steps[2 + 2 * axis, axis] = 2.0 / (n - 1), -2.0 / (n - 1)
     values, grads, inside = [], [], []
     for _, grid, ins in slicing._grid_chunks(level, params, points):
-        point_major = grid.transpose(0, 1)
-        if not point_major.is_contiguous():
+        point_major = grid.transpose(0, 1)  # (P, b, 3)
+        if stencil:  # (7P, b, 3): the point, then ±1 voxel along x, y, z
+            point_major = (point_major[None] + steps[:, None, None, :]).reshape(
+                -1, *point_major.shape[1:])
+        elif not point_major.is_contiguous():
             point_major = point_major.contiguous()
         s = torch.nn.functional.grid_sample(
-            data, point_major[None, :, :, None, :], mode="bilinear", padding_mode="zeros",
-            align_corners=True)[0, :, :, :, 0]  # (4, P, b)
+            data, point_major[None, :, :, None, :], mode="bilinear",
+            padding_mode="border" if stencil else "zeros",  # the stencil's ends stay inside
+            align_corners=True)[0, :, :, :, 0]  # (channels, P or 7P, b)
+        if stencil:
+            s = s[0].reshape(7, -1, s.shape[-1])  # (7, P, b)
+            # half the difference across two voxels, per normalised unit: × (n − 1) / 2
+            s = torch.stack([s[0]] + [(s[1 + 2 * a] - s[2 + 2 * a]) * ((n - 1) / 4.0)
+                                      for a, n in enumerate(level.size)])
         s = s.permute(2, 1, 0).cpu().numpy()  # (b, P, 4)
         values.append(s[..., 0])
         grads.append(s[..., 1:])

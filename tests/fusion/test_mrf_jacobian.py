@@ -137,3 +137,27 @@ def test_analytic_refinement_reaches_the_truth_and_local_ncc_keeps_differences(p
     fallback = mrf.refine_many(lncc, [(z, c)], 3, "analytic")[0]
     assert central[1] < c
     np.testing.assert_array_equal(central[0], fallback[0])
+
+
+def test_stencil_gradient_equals_the_gradient_tensor_away_from_the_faces(monkeypatch):
+    """A large level's 7-point stencil gives the tensor's gradient (trilinear interpolation
+    commutes with whole-voxel shifts) at every point more than a voxel inside."""
+    rng = np.random.default_rng(2)
+    volume = sitk.GetImageFromArray(rng.normal(100.0, 30.0, (20, 24, 28)).astype(np.float32))
+    volume.SetSpacing((0.8, 0.6, 1.1))
+    volume.SetOrigin((-11.0, -7.0, -10.0))
+    level = slicing.volume_level(volume, "cpu")
+    pts = _points() * 1.4
+    params = np.array([[0.2, -0.1, 0.3, 0.5, -1.0, 0.8], [-0.3, 0.25, -0.1, -1.0, 0.5, -2.0]])
+    monkeypatch.setattr(jacobian, "STENCIL_VOXELS", level.data.numel() + 1)
+    v_t, g_t, in_t = jacobian.sample_with_gradient(level, params, pts)
+    monkeypatch.setattr(jacobian, "STENCIL_VOXELS", 0)
+    v_s, g_s, in_s = jacobian.sample_with_gradient(level, params, pts)
+    np.testing.assert_array_equal(in_s, in_t)
+    q = np.column_stack([pts, np.ones(len(pts))])
+    norm = np.einsum("bij,pj->bpi", slicing._norm_maps(level, params), q)
+    margin = 1.0 - 2.0 / (np.array(level.size) - 1.0)  # a voxel from each face
+    deep = np.all(np.abs(norm) < margin, axis=2)
+    assert deep.sum() > 50 and (in_t & ~deep).any()  # both kinds of points are there
+    np.testing.assert_allclose(v_s[in_t], v_t[in_t], rtol=1e-6, atol=1e-3)
+    np.testing.assert_allclose(g_s[deep], g_t[deep], rtol=0, atol=1e-3 * np.abs(g_t).max())

@@ -24,7 +24,6 @@ import json
 import os
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 from fusion.bench.service_process import start_service, stop_service
@@ -97,6 +96,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _get_json(url: str, token: str) -> dict:
+    import urllib.request  # here, not at the top: every usnav command's parser imports this module
+
     req = urllib.request.Request(url, headers={"Authorization": f"Bearer {token}"})
     with urllib.request.urlopen(req, timeout=10) as r:  # noqa: S310 - loopback URL we built
         return json.loads(r.read())

@@ -44,6 +44,9 @@ STENCIL_VOXELS = 8_000_000
 def _axis_gradient(d: torch.Tensor, axis: int, out: torch.Tensor, scale: float) -> None:
     """``out`` = ``scale`` × central differences of ``d`` along ``axis``, one-sided at the faces."""
     n = d.shape[axis]
+    if n < 2:  # a single voxel across: no derivative along this axis
+        out.zero_()
+        return
     inner = torch.narrow(out, axis, 1, n - 2)
     torch.sub(torch.narrow(d, axis, 2, n - 2), torch.narrow(d, axis, 0, n - 2), out=inner)
     inner.mul_(0.5 * scale)

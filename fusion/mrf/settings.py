@@ -155,8 +155,11 @@ _SEARCHES = {  # labels k, shrink λ and the levels of each preset
               "levels": tuple(LevelSettings(f, r, t, max_iterations=200, patience=30)
                               for f, r, t in _PAPER_RADII)},
     "fast": {"labels": 5, "shrink": 0.1,
-             # the LM steps take the Jacobian from the volume's gradient (§V-B: 39 of 45
-             # against 35 with central differences, 0.60 s against 0.94 s in one sitting)
+             # the coarse levels' LM steps take the Jacobian from the volume's gradient
+             # (§V-B, NCC: 39 of 45 against 35 with central differences, 0.64 s against
+             # 0.94 s in one sitting); at full resolution central differences stay: the
+             # gradient there gave the same 39 of 45 and 0.05 s less, but 26 instead of
+             # 28 of the real bone's registrations (usnav bench slice-registration --suite)
              "levels": (LevelSettings(8, 0.2, 5.0, max_iterations=0, pixels=800,
                                       refine_iterations=10, global_candidates=4096,
                                       global_keep=32, keep=8, jacobian="analytic"),
@@ -165,7 +168,7 @@ _SEARCHES = {  # labels k, shrink λ and the levels of each preset
                         LevelSettings(2, 0.15, 3.0, max_iterations=0, pixels=2000,
                                       refine_iterations=10, keep=2, jacobian="analytic"),
                         LevelSettings(1, 0.1, 1.0, max_iterations=0, pixels=8000,
-                                      refine_iterations=10, keep=2, jacobian="analytic")),
+                                      refine_iterations=10, keep=2)),
              # judged on every fan pixel: on the 45 §V-B registrations a 40,000-pixel
              # subset lost 2 successes (76 % against 80 %) and saved no time
              "max_image_pixels": 80_000, "judge_pixels": None,

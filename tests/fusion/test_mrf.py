@@ -253,6 +253,31 @@ def test_batched_lm_step_is_each_hypothesis_own_step_on_its_own_pixels(pair, sim
             np.testing.assert_allclose(trials[k][1], p - step, rtol=0, atol=1e-9)
 
 
+def test_analytic_refinement_reaches_the_truth_and_local_ncc_keeps_differences(pair):
+    from fusion import slicing
+    from fusion.mrf import local_ncc
+
+    problem = _level_problem(pair, "ncc")
+    truth = np.concatenate([pair.params[:3], np.zeros(3)])
+    z = truth + np.array([0.04, -0.03, 0.03, 2.0, -1.5, 1.0])
+    c = problem.cost(z)
+    z_a, c_a, _ = mrf.refine_many(problem, [(z, c)], 15, "analytic")[0]
+    assert c_a < c
+    assert np.abs(z_a[:3] - truth[:3]).max() < 0.01 and np.abs(z_a[3:]).max() < 0.5
+    # local NCC has no analytic form here: "analytic" takes its central differences
+    pixels, sp, fan = slicing.check_image(pair.us2d, pair.spacing, pair.fan)
+    img = slicing.image_pyramid(pixels, sp, fan, (2,))[0]
+    idx = local_ncc.patch_indices(img.mask, 40, np.random.default_rng(0)).reshape(-1)
+    lncc = _Problem(problem.volume, img.points(idx), img.pixels.reshape(-1)[idx], "lncc",
+                    slicing.MIN_OVERLAP, problem.lo, problem.hi, problem.centre,
+                    problem.anchor)
+    c = lncc.cost(z)
+    central = mrf.refine_many(lncc, [(z, c)], 3, "central")[0]
+    fallback = mrf.refine_many(lncc, [(z, c)], 3, "analytic")[0]
+    assert central[1] < c
+    np.testing.assert_array_equal(central[0], fallback[0])
+
+
 def test_lm_forward_differences_and_step_tolerance(pair):
     problem = _level_problem(pair, "ncc")
     z = np.concatenate([pair.params[:3], np.zeros(3)]) + np.array([0.03, -0.02, 0.02, 1.5, -1.0,

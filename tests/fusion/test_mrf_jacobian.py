@@ -5,10 +5,9 @@ import pytest
 import SimpleITK as sitk
 import torch
 
-from fusion import mrf, slicing
-from fusion.mrf import jacobian, lm_steps, local_ncc
+from fusion import slicing
+from fusion.mrf import jacobian, lm_steps
 from fusion.mrf.levels import _Problem
-from fusion.phantoms.slice_pairs import make_synthetic_pair
 
 torch.set_num_threads(1)
 
@@ -105,38 +104,6 @@ def test_analytic_system_equals_the_differences_where_both_are_exact(similarity)
     # (a shift only adds a constant, which the standardisation removes)
     scale = np.maximum(np.abs(jac_c).max(axis=2, keepdims=True), 1e-2 * np.abs(jac_c).max())
     np.testing.assert_allclose(jac_a / scale, jac_c / scale, rtol=0, atol=1e-2)  # float32
-
-
-@pytest.fixture(scope="module")
-def pair():
-    return make_synthetic_pair(4)
-
-
-def test_analytic_refinement_reaches_the_truth_and_local_ncc_keeps_differences(pair):
-    level = slicing.volume_pyramid(pair.us3d, (2,), "cpu")[0]
-    pixels, sp, fan = slicing.check_image(pair.us2d, pair.spacing, pair.fan)
-    img = slicing.image_pyramid(pixels, sp, fan, (2,))[0]
-    idx = np.flatnonzero(img.mask.reshape(-1))[::3]
-    centre = np.append(img.points(idx).mean(axis=0), 0.0)
-    bound = np.array([0.3] * 3 + [30.0] * 3)
-    problem = _Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], "ncc",
-                       slicing.MIN_OVERLAP, pair.params - bound, pair.params + bound, centre,
-                       mrf.search_frame(pair.params, centre))
-    truth = np.concatenate([pair.params[:3], np.zeros(3)])
-    z = truth + np.array([0.04, -0.03, 0.03, 2.0, -1.5, 1.0])
-    c = problem.cost(z)
-    z_a, c_a, _ = mrf.refine_many(problem, [(z, c)], 15, "analytic")[0]
-    assert c_a < c
-    assert np.abs(z_a[:3] - truth[:3]).max() < 0.01 and np.abs(z_a[3:]).max() < 0.5
-    # local NCC has no analytic form here: "analytic" takes its central differences
-    idx = local_ncc.patch_indices(img.mask, 40, np.random.default_rng(0)).reshape(-1)
-    lncc = _Problem(level, img.points(idx), img.pixels.reshape(-1)[idx], "lncc",
-                    slicing.MIN_OVERLAP, problem.lo, problem.hi, centre, problem.anchor)
-    c = lncc.cost(z)
-    central = mrf.refine_many(lncc, [(z, c)], 3, "central")[0]
-    fallback = mrf.refine_many(lncc, [(z, c)], 3, "analytic")[0]
-    assert central[1] < c
-    np.testing.assert_array_equal(central[0], fallback[0])
 
 
 def test_stencil_gradient_equals_the_gradient_tensor_away_from_the_faces(monkeypatch):

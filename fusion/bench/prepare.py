@@ -9,7 +9,7 @@ before) and by :func:`fusion.mrf.prepare_volume` (strided passes), with one
 torch thread and the default threads; the command's wall time in a fresh
 process (``--threads``, 1 by default) with ``--no-cache``, on a first call
 (no cache file) and cached, beside the time a fresh process takes to import
-numpy, torch, SimpleITK and SciPy.
+numpy, torch and SimpleITK (the command needs no SciPy).
 Each time is the median of ``--repeats`` runs. The frame is the volume's
 own slice at a known pose with added noise, the start 0.05 rad and 3 mm off.
 """
@@ -128,9 +128,9 @@ def run_prepare_benchmark(repeats: int = 3, preset: str = "fast", threads: int =
                 raise RuntimeError(f"usnav register slice failed: {done.stderr.strip()[-500:]}")
             results[name] = (d / "result.json").read_text()
 
-        say("python importing numpy, torch, SimpleITK, SciPy")
+        say("python importing numpy, torch, SimpleITK")
         imports = _median(lambda: subprocess.run(
-            [sys.executable, "-c", "import numpy, torch, SimpleITK, scipy.ndimage"], env=env,
+            [sys.executable, "-c", "import numpy, torch, SimpleITK"], env=env,
             check=True), repeats)
         say("usnav register slice, --no-cache")
         plain = _median(lambda: call("--no-cache", name="off"), repeats)
@@ -142,7 +142,7 @@ def run_prepare_benchmark(repeats: int = 3, preset: str = "fast", threads: int =
     same = params["off"] == params["first"] == params["cached"]
     truth = np.array(_TRUTH)
     p = np.array(params["cached"])
-    rows.append(_row("python -c 'import numpy, torch, SimpleITK, scipy' (the floor)", "",
+    rows.append(_row("python -c 'import numpy, torch, SimpleITK' (the floor)", "",
                      imports, None))
     rows.append(_row("usnav register slice --no-cache", threads, plain, None))
     rows.append(_row("usnav register slice, first call (writes the cache)", threads, first,

@@ -23,7 +23,6 @@ import numpy as np
 import SimpleITK as sitk
 
 from calib import transforms as tf
-from fusion.choices import PARTIAL_ENGINES
 from fusion.cpd import CPDResult, rigid_cpd
 from fusion.pointsets import vessel_points
 from fusion.vessels import segment_ct_vessels, segment_us_vessels
@@ -88,13 +87,13 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
     is the partial method's EM engine (``"auto"``, ``"sparse"`` or ``"dense"``,
     see :func:`~fusion.cpd.partial.register_partial`); the other methods have none.
     """
+    from fusion.cpd.partial import check_engine, register_partial
+
     times = {}
     t = time.perf_counter()
     if segmenter not in ("vesselness", "unet"):
         raise ValueError(f"segmenter: expected vesselness or unet, got {segmenter!r}")
-    if engine not in PARTIAL_ENGINES:
-        raise ValueError(f"engine: expected one of {', '.join(PARTIAL_ENGINES)}, got {engine!r}")
-    if engine != "auto" and method != "partial":
+    if check_engine(engine) != "auto" and method != "partial":
         raise ValueError(f"engine: {engine!r} is an engine of method 'partial'; method "
                          f"{method!r} has none")
     if ct_mask is None and segmenter == "unet":
@@ -123,8 +122,6 @@ def register_vessels(ct: sitk.Image, us3d: sitk.Image, ct_mask: sitk.Image | Non
     times["points"] = time.perf_counter() - t
     t = time.perf_counter()
     if method == "partial":  # no sliding on partly overlapping sets, and a confidence
-        from fusion.cpd.partial import register_partial
-
         # The US points onto the CT ones, the direction its settings and confidence were
         # measured in: the inlier share it checks is the moving set's, and only the US set
         # lies wholly on the other (most CT vessels are outside the US field).

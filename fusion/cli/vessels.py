@@ -134,9 +134,9 @@ def _check_engine(args: argparse.Namespace) -> None:
 
 def _engine_used(args: argparse.Namespace) -> str | None:
     """The engine ``register_partial`` ran for ``--engine`` on ``--device`` (None: not partial)."""
-    from fusion.cpd.partial import _engine
+    from fusion.cpd.partial import resolve_engine
 
-    return _engine(args.engine, args.device) if args.method == "partial" else None
+    return resolve_engine(args.engine, args.device) if args.method == "partial" else None
 
 
 def _progress(quiet: bool):

@@ -73,8 +73,8 @@ from fusion.cpd.engine import select_device
 from fusion.cpd.registration import CPDResult, _spacing, _subset, cpd_log_likelihood, rigid_cpd
 from fusion.cpd.sparse import SparseEM, sparse_rigid_cpd
 
-__all__ = ["Confidence", "assess", "register_partial", "START_SIGMA_MM", "SIGMA_FRACTION",
-           "CENTROID_NOTE"]
+__all__ = ["Confidence", "assess", "register_partial", "check_engine", "resolve_engine",
+           "START_SIGMA_MM", "SIGMA_FRACTION", "CENTROID_NOTE"]
 
 START_SIGMA_MM = 10.0    # σ at the start when a start transform is given
 SIGMA_FRACTION = 0.85    # σ floor / median nearest-neighbour spacing of the fixed points
@@ -131,11 +131,16 @@ def _perturbed(start: np.ndarray, moving: np.ndarray, i: int, deg: float, mm: fl
     return tf.make_transform(rot, c - rot @ c + shift) @ start
 
 
-def _engine(engine: str, device) -> str:
-    """``"auto"``: the sparse EM on the CPU, the dense torch engine on a GPU."""
+def check_engine(engine: str) -> str:
+    """``engine`` if it names one of :data:`ENGINES`, else a ValueError saying which they are."""
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, got {engine!r}")
-    if engine == "auto":
+    return engine
+
+
+def resolve_engine(engine: str, device) -> str:
+    """The engine that runs: ``"auto"`` is the sparse EM on the CPU, the dense one on a GPU."""
+    if check_engine(engine) == "auto":
         return "sparse" if select_device(device).type == "cpu" else "dense"
     return engine
 
@@ -196,7 +201,7 @@ def assess(fixed, moving, fixed_from_moving, start, *, sigma2: float, w: float =
     start = tf.as_transform(start, "start")
     if not (isinstance(checks, int) and checks >= 0):
         raise ValueError(f"checks: expected a non-negative integer, got {checks!r}")
-    engine = _engine(engine, device)
+    engine = resolve_engine(engine, device)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     floor = SIGMA_FRACTION * _spacing(x) if min_sigma is None else float(min_sigma)
     moved_deg, moved_mm = _difference(result, start, y)
@@ -293,7 +298,7 @@ def register_partial(fixed, moving, init=None, *, w: float = 0.1,
     if not (isinstance(start_sigma, int | float) and start_sigma > 0
             and math.isfinite(start_sigma)):
         raise ValueError(f"start_sigma: expected a positive number (mm), got {start_sigma!r}")
-    engine = _engine(engine, device)
+    engine = resolve_engine(engine, device)
     if engine == "sparse" and init is not None and (cpd_options or dtype is not None):
         raise ValueError(f"{', '.join([*cpd_options, *(['dtype'] if dtype else [])])}: "
                          f"options of the dense engine; with engine='sparse' they do nothing")

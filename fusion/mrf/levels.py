@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -259,16 +259,20 @@ def mrf_level(problem: _Problem, para, cost, level: LevelSettings, labels: int,
 
 
 def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
-                 rng: np.random.Generator) -> tuple[list[tuple[np.ndarray, float]], int, int]:
-    """Screen the prior box, then refine the best few; (hypotheses, candidates, LM steps).
+                 rng: np.random.Generator) -> tuple[list[tuple[np.ndarray, float]], int, int,
+                                                    tuple[np.ndarray, float] | None]:
+    """Screen the prior box, then refine the best few; (hypotheses, candidates, LM steps, own).
 
     ``global_candidates`` scrambled Sobol points (I. M. Sobol', USSR Comput.
     Math. Math. Phys. 7(4), 1967; :mod:`fusion.mrf.sobol`) fill the box of
     ``half_width`` around the start parameters; the ``global_keep`` best and
     the start itself each get ``refine_iterations`` Levenberg–Marquardt steps
-    (:func:`refine_level`). The hypotheses come back as ``(z, cost)``, lowest
+    (:func:`refine_level`). With ``screen_pixels`` the candidates are first
+    scored on every k-th pixel (about that many) and only the ``screen_keep``
+    best of them on all. The hypotheses come back as ``(z, cost)``, lowest
     cost first; the start is among them where its own cost is finite, so the
-    best is never worse than ``z``.
+    best is never worse than ``z``; ``own`` is the start's own refinement (the
+    same object as its entry in the hypotheses; None where its cost is not finite).
     """
     from fusion.mrf.sobol import scrambled_sobol
 
@@ -277,16 +281,29 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
     start = problem.params(np.asarray(z)[None])[0]
     cand = search_from_params(start[None] + u * np.asarray(half_width)[None], problem.centre,
                               problem.anchor)
-    costs = problem.costs(cand)[0]
+    if level.screen_pixels is not None and level.screen_pixels < len(problem.points):
+        # a first pass on every k-th of the level's pixels, the best screen_keep scored on all
+        k = max(1, len(problem.points) // level.screen_pixels)
+        rough = replace(problem, points=problem.points[::k], target=problem.target[::k])
+        first = rough.costs(cand)[0]
+        problem.slices += rough.slices
+        costs = np.full(len(cand), math.inf)
+        best = [i for i in np.argsort(first, kind="stable")[:level.screen_keep]
+                if math.isfinite(first[i])]
+        if best:
+            costs[best] = problem.costs(cand[best])[0]
+    else:
+        costs = problem.costs(cand)[0]
     order = [i for i in np.argsort(costs)[:level.global_keep] if math.isfinite(costs[i])]
     seeds = [(np.asarray(z, dtype=np.float64).copy(), cost)] if math.isfinite(cost) else []
     seeds += [(cand[i], float(costs[i])) for i in order]
     if not seeds:  # nothing in the box overlaps the volume enough: keep the start
-        return [(np.asarray(z, dtype=np.float64).copy(), cost)], len(cand), 0
+        return [(np.asarray(z, dtype=np.float64).copy(), cost)], len(cand), 0, None
     refined = refine_many(problem, seeds, level.refine_iterations, level.jacobian,
                           level.step_tolerance)
     hypotheses = sorted(((z_r, c_r) for z_r, c_r, _ in refined), key=lambda h: h[1])
-    return hypotheses, len(cand), sum(n for _, _, n in refined)
+    own = (refined[0][0], refined[0][1]) if math.isfinite(cost) else None
+    return hypotheses, len(cand), sum(n for _, _, n in refined), own
 
 
 def refine_level(problem: _Problem, para, cost, iterations: int) -> tuple[np.ndarray, float, int]:
@@ -336,20 +353,27 @@ def refine_many(problem: _Problem, seeds, iterations: int, jacobian: str = "cent
     for i in range(6):
         for k, sign in enumerate(signs):
             offsets[1 + len(signs) * i + k, i] = sign * h[i]
+    # each hypothesis' normal equations at its pose, kept while a rejected step leaves it there
+    systems: list = [None] * len(seeds)
     for step_count in range(1, iterations + 1):
         if not active:
             break
         for j in active:
             steps[j] = step_count
-        found = lm_steps.trials(problem, [paras[j] for j in active],
-                                [mus[j] for j in active], analytic, offsets, h)
+        moved = [j for j in active if systems[j] is None]
+        if moved:
+            for j, system in zip(moved, lm_steps.normal_equations(
+                    problem, [paras[j] for j in moved], analytic, offsets, h), strict=True):
+                systems[j] = system if system is not None else False  # False: too few pixels
+        active = [j for j in active if systems[j] is not False]
+        if not active:
+            break
+        found = lm_steps.damped_steps([paras[j] for j in active], [systems[j] for j in active],
+                                      [mus[j] for j in active])
         stepping, trial_rows = [], []
         for j, trials in zip(active, found, strict=True):
-            if trials is not None:
-                stepping.append((j, trials))
-                trial_rows += [p for _, p in trials]
-        if not stepping:
-            break
+            stepping.append((j, trials))
+            trial_rows += [p for _, p in trials]
         trial_costs = problem.costs(np.array(trial_rows))[0].reshape(len(stepping), -1)
         still = []
         for (j, trials), tc in zip(stepping, trial_costs, strict=True):
@@ -357,6 +381,7 @@ def refine_many(problem: _Problem, seeds, iterations: int, jacobian: str = "cent
             if tc[best] < costs[j]:
                 step_norm = np.abs(trials[best][1] - paras[j]) / h
                 paras[j], costs[j], mus[j] = trials[best][1], float(tc[best]), trials[best][0]
+                systems[j] = None  # moved: its system is sampled afresh
                 if step_norm.max() < tolerance:
                     continue
             else:

@@ -1,15 +1,18 @@
-"""One Levenberg–Marquardt iteration of the slice search: the trial steps of many hypotheses.
+"""One Levenberg–Marquardt iteration of the slice search: normal equations and trial steps.
 
 :func:`fusion.mrf.levels.refine_many` takes the hypotheses of a level in
-lockstep; each iteration asks :func:`trials` for every hypothesis' four
-damped steps (Marquardt's diagonal scaling, μ/10 … 100μ), from the residual
-of the slice against the image and its Jacobian: by central or forward
-differences of probe slices, or from the volume's gradient
-(:mod:`fusion.mrf.jacobian`). SSD and NCC take every hypothesis in one batch
-of array operations; local NCC one hypothesis at a time. ``problem`` is a
-level's ``levels._Problem`` (volume, points, target, similarity,
-min_overlap, params). Written here because the steps are this search's own
-(SciPy's least_squares takes one problem at a time, with its own sampling).
+lockstep; each iteration asks :func:`normal_equations` for the ``JᵀJ`` and
+``Jᵀr`` of every hypothesis whose pose moved (one that stayed put after a
+rejected step keeps its system: the same pose gives the same slice), from
+the residual of the slice against the image and its Jacobian: by central or
+forward differences of probe slices, or from the volume's gradient
+(:mod:`fusion.mrf.jacobian`); :func:`damped_steps` turns a system into four
+damped steps (Marquardt's diagonal scaling, μ/10 … 100μ). SSD and NCC take
+every hypothesis in one batch of array operations; local NCC one hypothesis
+at a time. ``problem`` is a level's ``levels._Problem`` (volume, points,
+target, similarity, min_overlap, params). Written here because the steps are
+this search's own (SciPy's least_squares takes one problem at a time, with
+its own sampling).
 """
 
 from __future__ import annotations
@@ -20,11 +23,11 @@ from fusion import slicing
 from fusion.mrf import jacobian as slice_jacobian
 from fusion.mrf import local_ncc
 
-__all__ = ["trials"]
+__all__ = ["normal_equations", "damped_steps", "difference_system", "analytic_system"]
 
 
-def trials(problem, paras, mus, analytic: bool, offsets, h) -> list:
-    """Each hypothesis' LM trial steps ``[(μ, para)]`` (None: it stops), from its probe slices."""
+def normal_equations(problem, paras, analytic: bool, offsets, h) -> list:
+    """Each hypothesis' ``(JᵀJ (6, 6), Jᵀr (6,))`` at its pose ``paras[i]`` (None: it stops)."""
     zs = np.array(paras)
     if analytic:
         values, grads, inside = slice_jacobian.sample_with_gradient(
@@ -32,19 +35,44 @@ def trials(problem, paras, mus, analytic: bool, offsets, h) -> list:
         dv = slice_jacobian.residual_derivatives(
             grads, slice_jacobian.map_derivatives(problem.volume, zs, problem.params),
             problem.points)
-        system = analytic_system(problem, values, dv, inside)
-        return [None] * len(paras) if system is None else _steps_of(paras, *system, mus)
+        return _systems_of(len(paras), analytic_system(problem, values, dv, inside))
     rows = len(offsets)
     probe = (zs[:, None] + offsets[None]).reshape(-1, 6)
     values, inside = slicing.sample_slices(problem.volume, problem.params(probe),
                                            problem.points, "zeros")
     if problem.similarity == "lncc":
-        return [_lm_trials_lncc(problem, para, values[rows * a:rows * (a + 1)],
-                                inside[rows * a:rows * (a + 1)], h, mu)
-                for a, (para, mu) in enumerate(zip(paras, mus, strict=True))]
-    # every hypothesis' step in one batch of array operations
-    return _lm_trials_batch(problem, paras, values.reshape(len(paras), rows, -1),
-                            inside.reshape(len(paras), rows, -1), h, mus)
+        return [_lncc_system(problem, values[rows * a:rows * (a + 1)],
+                             inside[rows * a:rows * (a + 1)], h)
+                for a in range(len(paras))]
+    # every hypothesis' system in one batch of array operations
+    return _systems_of(len(paras), difference_system(
+        problem, values.reshape(len(paras), rows, -1), inside.reshape(len(paras), rows, -1), h))
+
+
+def _systems_of(n: int, system) -> list:
+    """Per hypothesis ``(JᵀJ, Jᵀr)`` from (sel, residuals (a, P), Jacobian (a, 6, P)), or None."""
+    out: list = [None] * n
+    if system is None:
+        return out
+    sel, r, jac = system
+    jtj = jac @ jac.transpose(0, 2, 1)
+    g = (jac @ r[..., None])[..., 0]
+    for k, i in enumerate(sel):
+        out[i] = (jtj[k], g[k])
+    return out
+
+
+def damped_steps(paras, systems, mus) -> list[list[tuple[float, np.ndarray]]]:
+    """The four trial steps ``(μ, para)`` of each hypothesis from its ``(JᵀJ, Jᵀr)``.
+
+    The normal equations are scaled by the diagonal of ``JᵀJ`` (Marquardt's
+    scaling) and damped by ``μ/10, μ, 10μ, 100μ``.
+    """
+    if not len(paras):
+        return []
+    jtj = np.stack([s[0] for s in systems])
+    g = np.stack([s[1] for s in systems])
+    return _damped_steps(paras, jtj, g, mus)
 
 
 def _damped_steps(paras, jtj, g, mus) -> list[list[tuple[float, np.ndarray]]]:
@@ -82,27 +110,6 @@ def _standardise(v, w, nn):
     sigma = np.maximum(np.sqrt((c * c).sum(axis=-1, keepdims=True)
                                / nn.reshape(shape[:-1] + (1,))), 1e-12)
     return c / sigma, sigma
-
-
-def _steps_of(paras, sel, r, jac, mus) -> list:
-    """The damped trial steps of hypotheses ``sel``: residuals (A, P), ``jac`` (A, 6, P)."""
-    out: list = [None] * len(paras)
-    jtj = jac @ jac.transpose(0, 2, 1)
-    g = (jac @ r[..., None])[..., 0]
-    steps = _damped_steps([paras[i] for i in sel], jtj, g, [mus[i] for i in sel])
-    for i, trial in zip(sel, steps, strict=True):
-        out[i] = trial
-    return out
-
-
-def _lm_trials_batch(problem, paras, values, inside, h, mus):
-    """The trial steps ``[(μ, para)]`` of one LM iteration for SSD and NCC, per hypothesis.
-
-    Returns one list per hypothesis, or None where too few pixels stay inside (it stops).
-    ``values`` and ``inside`` are (A, rows, P): each hypothesis' probe slices.
-    """
-    system = difference_system(problem, values, inside, h)
-    return [None] * len(paras) if system is None else _steps_of(paras, *system, mus)
 
 
 def difference_system(problem, values, inside, h):
@@ -150,8 +157,8 @@ def analytic_system(problem, values, dv, inside):
     return sel, s - t, jac
 
 
-def _lm_trials_lncc(problem, para, values, inside, h, mu):
-    """The trial steps ``[(μ, para)]`` of one LM iteration on local NCC (None: stop).
+def _lncc_system(problem, values, inside, h):
+    """``(JᵀJ, Jᵀr)`` of one LM iteration on local NCC (None: too few whole patches inside).
 
     ``values`` and ``inside`` hold the slice at ``para`` and then, per parameter,
     the slices at ``+h`` and ``−h`` (central differences) or at ``+h`` only
@@ -172,4 +179,4 @@ def _lm_trials_lncc(problem, para, values, inside, h, mu):
         jac = (s[1::2] - s[2::2]) / (2.0 * h[:, None])  # (6, P)
     else:
         jac = (s[1:] - s[0]) / h[:, None]
-    return _damped_steps([para], (jac @ jac.T)[None], (jac @ r)[None], [mu])[0]
+    return jac @ jac.T, jac @ r

@@ -241,24 +241,28 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
             "image misses the volume; check the initial transform")
 
     hypotheses = [z0.copy()]
+    lineage: int | None = 0  # where the start's own line of descent sits in hypotheses
     iterations, refines, generations, slices, carried = [], [], [], [], []
     half_width = np.where(np.isfinite(bound), bound, np.repeat(DEFAULT_MAX_MOTION, 3))
     for lv in settings.levels:
         prob = problem_at(lv.factor, lv.pixels)
         n_mrf = n_ref = n_glob = 0
         found: list[tuple[np.ndarray, float]] = []
+        descendant = None  # the start's line of descent after this level, (z, cost)
         if lv.global_candidates > 0:
             # Candidates are scored by NCC: unlike a mean SSD it does not favour poses
             # whose overlap with the volume covers only the darker part of the image.
             scout = replace(prob, similarity="ncc")
-            for z in hypotheses:
+            for i, z in enumerate(hypotheses):
                 # Screened even where the start itself falls short of the overlap on this
                 # level's pixels (a coarse volume is a little smaller than the full one).
-                screened, n, steps = global_level(scout, z, scout.cost(z), lv, half_width,
-                                                  rng)
+                screened, n, steps, own = global_level(scout, z, scout.cost(z), lv,
+                                                       half_width, rng)
                 found += screened
                 n_glob += n
                 n_ref += steps
+                if i == lineage:
+                    descendant = own
             prob.slices += scout.slices
         else:
             found = list(zip(hypotheses, prob.costs(np.array(hypotheses))[0].tolist(),
@@ -277,8 +281,18 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
                 for i, (z, cost, n) in zip(live, refined, strict=True):
                     found[i] = (z, cost)
                     n_ref += n
+            if lineage is not None and math.isfinite(found[lineage][1]):
+                descendant = found[lineage]
         found.sort(key=lambda h: h[1])
         hypotheses = [z for z, _ in found[:lv.keep]]
+        lineage = None
+        if descendant is not None:
+            lineage = next((i for i, z in enumerate(hypotheses) if z is descendant[0]), None)
+            if lineage is None and settings.carry_start:
+                # the start's descendant goes on beside the level's best (issue 21: near
+                # starts, a wider screen turns up false minima that outrank it at 1/8)
+                hypotheses.append(descendant[0])
+                lineage = len(hypotheses) - 1
         iterations.append(n_mrf)
         refines.append(n_ref)
         generations.append(n_glob)

@@ -55,7 +55,9 @@ class LevelSettings:
     (the volume's gradient, :mod:`fusion.mrf.jacobian`); ``step_tolerance``: a
     hypothesis stops once a step moves no parameter by more than this fraction
     of its difference step (half a voxel in translation, as much at the image's
-    mean radius in rotation).
+    mean radius in rotation). ``screen_pixels``: the screen first scores every
+    candidate on about this many of the level's pixels (every k-th) and only
+    its ``screen_keep`` best on all of them (None: every candidate on all).
     """
 
     factor: int
@@ -71,6 +73,8 @@ class LevelSettings:
     keep: int = 1
     jacobian: str = "central"
     step_tolerance: float = 0.05
+    screen_pixels: int | None = None
+    screen_keep: int = 512
 
     def radii(self) -> np.ndarray:
         return np.array([self.rotation_radius] * 3 + [self.translation_radius] * 3)
@@ -94,6 +98,9 @@ class SearchSettings:
     max_image_pixels: int | None = None
     judge_pixels: int | None = None
     similarity: str = "ssd"  # used where register_slice is given none (paper: eq. 5's SSD)
+    # the start's own line of descent goes on to the next level even where the level's best
+    # ``keep`` outrank it (one hypothesis more; False: the best only)
+    carry_start: bool = False
 
     def check(self) -> SearchSettings:
         k = self.labels
@@ -142,6 +149,13 @@ class SearchSettings:
             if not (math.isfinite(lv.step_tolerance) and lv.step_tolerance >= 0):
                 raise ValueError(f"{where}: step_tolerance must be a non-negative number, "
                                  f"got {lv.step_tolerance}")
+            if lv.screen_pixels is not None and (not isinstance(lv.screen_pixels, int | np.integer)
+                                                 or lv.screen_pixels < 16):
+                raise ValueError(f"{where}: screen_pixels must be None (all) or an integer of "
+                                 f"at least 16, got {lv.screen_pixels!r}")
+            if lv.screen_keep < lv.global_keep:
+                raise ValueError(f"{where}: screen_keep ({lv.screen_keep}) must be at least "
+                                 f"global_keep ({lv.global_keep})")
             if lv.pixels is not None and lv.pixels < 16:
                 raise ValueError(f"{where}: pixels must be None (all) or at least 16, "
                                  f"got {lv.pixels}")
@@ -160,9 +174,13 @@ _SEARCHES = {  # labels k, shrink λ and the levels of each preset
              # 0.94 s in one sitting); at full resolution central differences stay: the
              # gradient there gave the same 39 of 45 and 0.05 s less, but 26 instead of
              # 28 of the real bone's registrations (usnav bench slice-registration --suite)
+             # the screen scores its 4,096 poses on 200 of the 800 pixels first and only its
+             # best 512 on all 800: on 90 §V-B registrations, the real bone and the coarse
+             # linear case the same end poses as scoring all 4,096 on 800, 0.1 s sooner
              "levels": (LevelSettings(8, 0.2, 5.0, max_iterations=0, pixels=800,
                                       refine_iterations=10, global_candidates=4096,
-                                      global_keep=32, keep=8, jacobian="analytic"),
+                                      global_keep=32, keep=8, jacobian="analytic",
+                                      screen_pixels=200, screen_keep=512),
                         LevelSettings(4, 0.2, 5.0, max_iterations=0, pixels=2000,
                                       refine_iterations=10, keep=3, jacobian="analytic"),
                         LevelSettings(2, 0.15, 3.0, max_iterations=0, pixels=2000,

@@ -139,6 +139,27 @@ def test_fast_preset_from_a_far_start_and_ncc_under_gain(pair):
     assert res.global_candidates[0] == 4096
 
 
+def test_carry_start_keeps_the_start_s_descendant_beside_the_best(pair):
+    """From a far start the screen's best outrank the start's own refinement: with
+    carry_start it goes on too, one hypothesis more a level while outranked, and the
+    judge still picks the truth among them."""
+    from dataclasses import replace
+
+    init = pair.params + np.array([0.25, -0.2, 0.3, 8.0, -6.0, 7.0])
+    two = replace(mrf.PRESETS["fast"], levels=tuple(
+        replace(lv, keep=2) for lv in mrf.PRESETS["fast"].levels))
+    runs = {carry: mrf.register_slice(pair.us3d, pair.us2d, pair.spacing, init,
+                                      preset=replace(two, carry_start=carry),
+                                      mask=pair.fan, seed=0, device="cpu")
+            for carry in (False, True)}
+    assert runs[False].hypotheses == [2, 2, 2, 2]
+    assert runs[True].hypotheses[:2] == [3, 3]  # the best two and the start's descendant
+    assert all(n in (2, 3) for n in runs[True].hypotheses)
+    for res in runs.values():
+        assert np.linalg.norm(res.params[:3] - pair.params[:3]) < 0.01
+        assert np.linalg.norm(res.params[3:] - pair.params[3:]) < 0.2
+
+
 def test_fast_preset_carries_hypotheses_from_starts_as_far_as_seed_003s(pair):
     # Starts of the §V-B range (±0.5 rad, ±12 mm per parameter); on this pair one single
     # search path (keep = 1) ends 0.5 rad away from the third of them.
@@ -171,9 +192,10 @@ def test_the_screen_runs_where_the_start_misses_the_volume(pair):
     assert not np.isfinite(problem.cost(z0))
     screen = mrf.LevelSettings(1, 0.1, 1.0, global_candidates=256, global_keep=4,
                                refine_iterations=2)
-    hypotheses, screened, steps = mrf.global_level(problem, z0, problem.cost(z0), screen,
-                                                   half_width, np.random.default_rng(0))
+    hypotheses, screened, steps, own = mrf.global_level(
+        problem, z0, problem.cost(z0), screen, half_width, np.random.default_rng(0))
     assert screened == 256 and len(hypotheses) == 4 and steps > 0
+    assert own is None  # the start itself was not refined (it misses the volume)
     costs = [c for _, c in hypotheses]
     assert np.all(np.isfinite(costs)) and costs == sorted(costs)
 
@@ -222,7 +244,7 @@ def test_batched_lm_step_is_each_hypothesis_own_step_on_its_own_pixels(pair, sim
     """The batch of Levenberg–Marquardt steps equals, per hypothesis, the step computed
     directly on the pixels that stay inside the volume in all its probes (its own mask)."""
     from fusion import slicing
-    from fusion.mrf.lm_steps import _lm_trials_batch
+    from fusion.mrf import lm_steps
 
     problem = _level_problem(pair, similarity)
     z0 = np.concatenate([pair.params[:3], np.zeros(3)])
@@ -237,7 +259,8 @@ def test_batched_lm_step_is_each_hypothesis_own_step_on_its_own_pixels(pair, sim
     kept = inside.all(axis=1).mean(axis=1)
     assert 0.25 < kept[2] < kept[1] < kept[0]  # three different masks
     mus = [1e-3, 0.1, 10.0]
-    batch = _lm_trials_batch(problem, paras, values, inside, h, mus)
+    systems = lm_steps._systems_of(3, lm_steps.difference_system(problem, values, inside, h))
+    batch = lm_steps.damped_steps(paras, systems, mus)
     for p, v, m, mu, trials in zip(paras, values, inside, mus, batch, strict=True):
         keep = m.all(axis=0)
         s, t = v[:, keep].astype(np.float64), problem.target[keep].astype(np.float64)
@@ -294,6 +317,82 @@ def test_lm_forward_differences_and_step_tolerance(pair):
     for bad in ({"jacobian": "backward"}, {"step_tolerance": -1.0}):
         with pytest.raises(ValueError, match="level 1"):
             mrf.SearchSettings("x", 5, 0.1, (mrf.LevelSettings(4, 0.1, 1.0, **bad),)).check()
+
+
+@pytest.mark.parametrize("jacobian", ["central", "analytic"])
+def test_a_rejected_step_keeps_its_normal_equations(pair, monkeypatch, jacobian):
+    """Each pose's normal equations are sampled once: after a rejected step the hypothesis
+    steps again, more damped, from the system it has, which is the one sampled afresh at
+    that pose (alone or beside other hypotheses: the same to float32 rounding of the grid)."""
+    from fusion.mrf import lm_steps
+
+    problem = _level_problem(pair, "ncc")
+    z0 = np.concatenate([pair.params[:3], np.zeros(3)])
+    seeds = [z0 + np.array(d) for d in ([0.03, -0.02, 0.02, 1.5, -1.0, 0.8],
+                                         [-0.02, 0.01, 0.03, -1.0, 2.0, 0.5])]
+    seeds = [(z, problem.cost(z)) for z in seeds]
+    real = lm_steps.normal_equations
+    asked = []
+
+    def spy(problem, paras, *args):
+        out = real(problem, paras, *args)
+        for p, system in zip(paras, out, strict=True):
+            asked.append(p.tobytes())
+            alone = real(problem, [p], *args)[0]
+            np.testing.assert_allclose(alone[0], system[0], rtol=1e-6, atol=1e-9)
+            np.testing.assert_allclose(alone[1], system[1], rtol=1e-6, atol=1e-9)
+        return out
+
+    monkeypatch.setattr(lm_steps, "normal_equations", spy)
+    refined = mrf.refine_many(problem, seeds, 15, jacobian, 0.0)
+    assert len(set(asked)) == len(asked)  # no pose sampled twice
+    steps = sum(n for *_, n in refined)
+    assert len(asked) < steps  # rejected steps (tolerance 0 runs to the end) sampled nothing
+    for (_, c), (_, c_r, _) in zip(seeds, refined, strict=True):
+        assert c_r < c
+
+
+def test_the_two_pass_screen_scores_only_its_best_on_every_pixel(pair, monkeypatch):
+    """With screen_pixels the screen scores every candidate on every k-th pixel, then its
+    screen_keep best on all; kept as wide as the candidates it is the one-pass screen."""
+    from dataclasses import replace
+
+    from fusion.mrf import levels
+
+    problem = _level_problem(pair, "ncc", step=2)
+    z0 = np.concatenate([pair.params[:3], np.zeros(3)]) + np.array([0.1, 0, 0, 3.0, 0, 0])
+    half_width = np.array([0.2] * 3 + [8.0] * 3)
+    one = mrf.LevelSettings(8, 0.1, 1.0, max_iterations=0, global_candidates=256,
+                            global_keep=4, refine_iterations=2)
+    scored = []  # (pixels, candidates) of each costs call
+
+    def spy(self, z):
+        scored.append((len(self.points), len(np.atleast_2d(z))))
+        return real(self, z)
+
+    real = levels._Problem.costs
+    monkeypatch.setattr(levels._Problem, "costs", spy)
+    runs, c0 = {}, problem.cost(z0)
+    for name, lv in (("one pass", one),
+                     ("all kept", replace(one, screen_pixels=50, screen_keep=256)),
+                     ("two pass", replace(one, screen_pixels=50, screen_keep=32))):
+        scored.clear()
+        runs[name] = mrf.global_level(replace(problem), z0, c0, lv, half_width,
+                                      np.random.default_rng(0))[0]
+        runs[name + " calls"] = list(scored)
+    n = len(problem.points)
+    k = n // 50
+    assert runs["two pass calls"][:2] == [(len(problem.points[::k]), 256), (n, 32)]
+    assert runs["one pass calls"][0] == (n, 256)
+    for (za, ca), (zb, cb) in zip(runs["one pass"], runs["all kept"], strict=True):
+        np.testing.assert_array_equal(za, zb)
+        assert ca == cb
+    best_one = runs["one pass"][0][1]
+    assert runs["two pass"][0][1] <= best_one + 0.05  # the rough pass keeps the good poses
+    for bad, match in (({"screen_pixels": 8}, "screen_pixels"),
+                       ({"screen_keep": 2}, "screen_keep")):
+        with pytest.raises(ValueError, match=match):
+            mrf.SearchSettings("x", 5, 0.1, (replace(one, **bad),)).check()
 
 
 def test_a_level_screens_or_runs_the_mrf_not_both(pair):

@@ -55,8 +55,10 @@ minima as low as the truth's, while at full resolution the truth ranks
 first. So the fast preset keeps several hypotheses through the pyramid and
 lets the finest level choose:
 
-1. a 1/8 level screens 4,096 Sobol points of the prior box by NCC on 800
-   fan pixels and polishes the 32 best (and the start) with ten
+1. a 1/8 level screens 4,096 Sobol points of the prior box by NCC, first on
+   200 of its 800 fan pixels and then its best 512 on all 800 (the same end
+   poses as scoring all 4,096 on 800 in every registration measured, 0.1 s
+   sooner), and polishes the 32 best (and the start) with ten
    Levenberg–Marquardt steps each (:func:`global_level`); NCC rather than a
    mean SSD because it does not reward poses whose overlap with the volume
    keeps only the darker part of the image; the 8 best go on;
@@ -66,22 +68,29 @@ lets the finest level choose:
 3. at full resolution the 2 get ten steps on 8,000 fan pixels, and the one
    with the better similarity on every fan pixel is the result.
 
-The Levenberg–Marquardt steps take central differences (12 probe slices a
-step; forward differences, 6, lost half the successes on the §V-B
-registrations) and stop a hypothesis once its step is under a twentieth of
-the difference step (``LevelSettings.step_tolerance``). All hypotheses'
-probes are sampled in one batch and their steps solved in one batch of array
-operations (:func:`refine_many`); the similarities are one-pass sums (matrix
-products with the image's 1, t, t²) over trilinear samples that read 0
-outside the volume, where they are masked anyway.
+The Levenberg–Marquardt steps take the Jacobian from the volume's gradient
+at 1/8, 1/4 and 1/2 (:mod:`.jacobian`: one 4-channel sample a pixel) and
+central differences at full resolution (12 probe slices a step; forward
+differences, 6, lost half the successes on the §V-B registrations), and stop
+a hypothesis once its step is under a twentieth of the difference step
+(``LevelSettings.step_tolerance``). A pose's normal equations are sampled
+once: after a rejected step the hypothesis steps again, more damped, from
+the system it has (:mod:`.lm_steps`). All hypotheses' probes are sampled in
+one batch and their steps solved in one batch of array operations
+(:func:`refine_many`); the similarities are one-pass sums (matrix products
+with the image's 1, t, t²) over trilinear samples that read 0 outside the
+volume, where they are masked anyway. ``SearchSettings.carry_start`` (off in
+the presets) also carries the start's own descendant to the next level
+where the level's best outrank it.
 
 The fast preset's cost is bounded by design, not by the image's size (issue
 21): an image of more than 80,000 pixels is first reduced by the smallest
 integer factor that brings it under (an 820 × 616 frame at 0.085 mm against
 0.5 mm voxels is searched as 273 × 205 pixels), never to pixels coarser than
 the volume's finest voxel (:func:`image_reduction`); every level samples a
-fixed number of pixels; the last hypotheses are judged on 40,000 fan pixels
-at most. The ``paper`` preset sets neither bound: Algorithm 1 on every pixel.
+fixed number of pixels; the last two hypotheses are judged on every fan
+pixel (a 40,000-pixel subset lost successes and saved no time). The
+``paper`` preset sets no bound: Algorithm 1 on every pixel.
 
 Similarities: ``ssd`` (eq. 5, the mean over the pixels inside), ``ncc``
 (global, for images whose gain differs) and ``lncc``, local NCC over 3 × 3
@@ -95,7 +104,9 @@ measurements: README, ``usnav bench slice-registration``). Any level can
 still run them (``max_iterations`` > 0), with one hypothesis or several.
 
 Modules: :mod:`.settings` (levels, searches, presets), :mod:`.levels` (one
-level's MRF search, screen and Levenberg–Marquardt steps), :mod:`.local_ncc`
+level's MRF search, screen and Levenberg–Marquardt steps), :mod:`.lm_steps`
+(the steps' normal equations and damping), :mod:`.jacobian` (the gradient
+Jacobian), :mod:`.sobol` (the screen's points), :mod:`.local_ncc`
 (the patch similarity), :mod:`.registration`
 (:func:`prepare_volume`, :func:`register_slice`).
 """

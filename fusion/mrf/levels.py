@@ -284,7 +284,8 @@ def global_level(problem: _Problem, z, cost, level: LevelSettings, half_width,
     if level.screen_pixels is not None and level.screen_pixels < len(problem.points):
         # a first pass on every k-th of the level's pixels, the best screen_keep scored on all
         k = max(1, len(problem.points) // level.screen_pixels)
-        rough = replace(problem, points=problem.points[::k], target=problem.target[::k])
+        rough = replace(problem, points=problem.points[::k], target=problem.target[::k],
+                        slices=0)
         first = rough.costs(cand)[0]
         problem.slices += rough.slices
         costs = np.full(len(cand), math.inf)

@@ -377,9 +377,11 @@ def test_the_two_pass_screen_scores_only_its_best_on_every_pixel(pair, monkeypat
                      ("all kept", replace(one, screen_pixels=50, screen_keep=256)),
                      ("two pass", replace(one, screen_pixels=50, screen_keep=32))):
         scored.clear()
-        runs[name] = mrf.global_level(replace(problem), z0, c0, lv, half_width,
+        counted = replace(problem, slices=5)
+        runs[name] = mrf.global_level(counted, z0, c0, lv, half_width,
                                       np.random.default_rng(0))[0]
         runs[name + " calls"] = list(scored)
+        assert counted.slices == 5 + sum(b for _, b in scored)  # every slice counted once
     n = len(problem.points)
     k = n // 50
     assert runs["two pass calls"][:2] == [(len(problem.points[::k]), 256), (n, 32)]

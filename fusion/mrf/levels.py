@@ -371,13 +371,10 @@ def refine_many(problem: _Problem, seeds, iterations: int, jacobian: str = "cent
             break
         found = lm_steps.damped_steps([paras[j] for j in active], [systems[j] for j in active],
                                       [mus[j] for j in active])
-        stepping, trial_rows = [], []
-        for j, trials in zip(active, found, strict=True):
-            stepping.append((j, trials))
-            trial_rows += [p for _, p in trials]
-        trial_costs = problem.costs(np.array(trial_rows))[0].reshape(len(stepping), -1)
+        trial_costs = problem.costs(np.array([p for trials in found for _, p in trials]))[0]
         still = []
-        for (j, trials), tc in zip(stepping, trial_costs, strict=True):
+        for j, trials, tc in zip(active, found, trial_costs.reshape(len(active), -1),
+                                 strict=True):
             best = int(np.argmin(tc))
             if tc[best] < costs[j]:
                 step_norm = np.abs(trials[best][1] - paras[j]) / h

@@ -66,21 +66,12 @@ def damped_steps(paras, systems, mus) -> list[list[tuple[float, np.ndarray]]]:
     """The four trial steps ``(μ, para)`` of each hypothesis from its ``(JᵀJ, Jᵀr)``.
 
     The normal equations are scaled by the diagonal of ``JᵀJ`` (Marquardt's
-    scaling) and damped by ``μ/10, μ, 10μ, 100μ``.
+    scaling) and damped by ``μ/10, μ, 10μ, 100μ``; every hypothesis in one batch.
     """
     if not len(paras):
         return []
-    jtj = np.stack([s[0] for s in systems])
-    g = np.stack([s[1] for s in systems])
-    return _damped_steps(paras, jtj, g, mus)
-
-
-def _damped_steps(paras, jtj, g, mus) -> list[list[tuple[float, np.ndarray]]]:
-    """The four trial steps ``(μ, para)`` per hypothesis from ``JᵀJ`` (A, 6, 6) and ``Jᵀr``.
-
-    The normal equations are scaled by the diagonal of ``JᵀJ`` (Marquardt's
-    scaling) and damped by ``μ/10, μ, 10μ, 100μ``.
-    """
+    jtj = np.stack([s[0] for s in systems])  # (A, 6, 6)
+    g = np.stack([s[1] for s in systems])  # (A, 6)
     scale = np.sqrt(np.maximum(np.diagonal(jtj, axis1=1, axis2=2), 1e-30))  # (A, 6)
     a = jtj / (scale[:, :, None] * scale[:, None, :])
     b = g / scale

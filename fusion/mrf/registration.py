@@ -241,14 +241,15 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
             "image misses the volume; check the initial transform")
 
     hypotheses = [z0.copy()]
-    lineage: int | None = 0  # where the start's own line of descent sits in hypotheses
+    # with carry_start: where the start's own line of descent sits in hypotheses (else None)
+    lineage: int | None = 0 if settings.carry_start else None
     iterations, refines, generations, slices, carried = [], [], [], [], []
     half_width = np.where(np.isfinite(bound), bound, np.repeat(DEFAULT_MAX_MOTION, 3))
     for lv in settings.levels:
         prob = problem_at(lv.factor, lv.pixels)
         n_mrf = n_ref = n_glob = 0
         found: list[tuple[np.ndarray, float]] = []
-        descendant = None  # the start's line of descent after this level, (z, cost)
+        descendant = None  # the start's line of descent after this level (its z)
         if lv.global_candidates > 0:
             # Candidates are scored by NCC: unlike a mean SSD it does not favour poses
             # whose overlap with the volume covers only the darker part of the image.
@@ -261,8 +262,8 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
                 found += screened
                 n_glob += n
                 n_ref += steps
-                if i == lineage:
-                    descendant = own
+                if i == lineage and own is not None:
+                    descendant = own[0]
             prob.slices += scout.slices
         else:
             found = list(zip(hypotheses, prob.costs(np.array(hypotheses))[0].tolist(),
@@ -282,16 +283,16 @@ def register_slice(volume, image, spacing=None, init=None, preset="fast",
                     found[i] = (z, cost)
                     n_ref += n
             if lineage is not None and math.isfinite(found[lineage][1]):
-                descendant = found[lineage]
+                descendant = found[lineage][0]
         found.sort(key=lambda h: h[1])
         hypotheses = [z for z, _ in found[:lv.keep]]
         lineage = None
         if descendant is not None:
-            lineage = next((i for i, z in enumerate(hypotheses) if z is descendant[0]), None)
-            if lineage is None and settings.carry_start:
+            lineage = next((i for i, z in enumerate(hypotheses) if z is descendant), None)
+            if lineage is None:
                 # the start's descendant goes on beside the level's best (issue 21: near
                 # starts, a wider screen turns up false minima that outrank it at 1/8)
-                hypotheses.append(descendant[0])
+                hypotheses.append(descendant)
                 lineage = len(hypotheses) - 1
         iterations.append(n_mrf)
         refines.append(n_ref)

@@ -92,6 +92,8 @@ def read_sequence(path) -> TrackedSequence:
         ) from None
     frames = sitk.GetArrayFromImage(image)
     if info.frames_in_components:
+        if frames.ndim == image.GetDimension():  # one frame, given as a scalar image
+            frames = frames[..., None]
         frames = np.moveaxis(frames, -1, 0)
     elif image.GetDimension() == 2:
         frames = frames[None]

@@ -142,7 +142,8 @@ def _read_header(path: Path, reader: sitk.ImageFileReader) -> _Header:
     keys = reader.GetMetaDataKeys()
     values = {k: reader.GetMetaData(k) for k in keys}
 
-    list_axis = ncomp > 1 and values.get("NRRD_kinds[pixel]", "").strip() == "list"
+    # one frame is a list of one (SimpleITK 2.6 reads it as a 1-component vector image)
+    list_axis = values.get("NRRD_kinds[pixel]", "").strip() == "list"
     frames_in_components = dim == 2 and list_axis
     if dim == 3 and list_axis:
         raise SequenceFormatError(

@@ -4,6 +4,9 @@
 digital abdomen (:mod:`fusion.phantoms.slice_pairs`); both presets beside the
 paper's figures (0.526 → 0.016 rad, 13.39 → 1.94 mm, about 120 s on 8 cores).
 ``--suite`` runs issue 21's evaluation suite instead (:mod:`fusion.bench.slice_suite`).
+``--diagnose`` registers each failure of the fast preset again from the truth
+itself with the screen off, to say where the miss comes from
+(:func:`classify_failure`).
 """
 
 from __future__ import annotations
@@ -19,10 +22,15 @@ from fusion.choices import SIMILARITIES
 if TYPE_CHECKING:
     import numpy as np
 
-__all__ = ["run_slice_benchmark", "add_benchmarks"]
+__all__ = ["run_slice_benchmark", "add_benchmarks", "classify_failure", "diagnose_failure",
+           "DIAGNOSES"]
 
 PAPER_FIGURES = {"registrations": 45, "rotation_before": 0.526, "rotation_after": 0.016,
                  "translation_before": 13.39, "translation_after": 1.94, "seconds": 120.0}
+
+
+# the kinds of failure --diagnose tells apart (classify_failure)
+DIAGNOSES = ("similarity", "search", "levels")
 
 
 # --------------------------------------------------------------------------- benchmark
@@ -53,6 +61,60 @@ def _fan_tre(fan_points: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     pa = tf.apply(tf.invert(a), q)
     pb = tf.apply(tf.invert(b), q)
     return float(np.mean(np.linalg.norm(pa - pb, axis=1)))
+
+
+def classify_failure(cost_failed: float, cost_truth: float, from_truth_succeeds: bool,
+                     cost_from_truth: float) -> str:
+    """Where a failed registration's miss comes from, one of :data:`DIAGNOSES`.
+
+    Costs are the similarity on every fan pixel at full resolution (lower is
+    better): of the failed end pose, of the truth, and of where the preset
+    started at the truth ends. ``similarity``: a pose outside the success
+    bounds scores better than the truth's basin (the truth, or where the
+    preset started there ends when that is a success), so no search can
+    help; ``search``: the preset started at the truth succeeds, at a better
+    cost than the failed run's, so the search never reached the truth's
+    basin; ``levels``: started at the truth it fails too, at a worse cost than
+    the truth's: its pyramid levels carry the pose off the truth and the finer
+    ones do not bring it back.
+    """
+    basin = min(cost_truth, cost_from_truth) if from_truth_succeeds else cost_truth
+    if cost_failed < basin or (not from_truth_succeeds and cost_from_truth < cost_truth):
+        return "similarity"
+    return "search" if from_truth_succeeds else "levels"
+
+
+def diagnose_failure(pyramid, pair, preset: str, similarity: str, cost_failed: float,
+                     seed: int, device="cpu") -> dict:
+    """Register ``pair`` again from its truth with the preset's screen off; the diagnosis.
+
+    The same search, with every level's ``global_candidates`` set to 0 (so
+    the start's own line of descent is all there is), from the true pose;
+    :func:`classify_failure` reads the result against the failed run's
+    full-resolution cost ``cost_failed``.
+    """
+    from dataclasses import replace
+
+    import numpy as np
+
+    from fusion import mrf
+    from fusion.mrf.settings import resolve_settings
+    from fusion.slice_io import succeeded
+
+    settings = resolve_settings(preset)
+    unscreened = replace(settings, levels=tuple(replace(lv, global_candidates=0)
+                                                for lv in settings.levels))
+    res = mrf.register_slice(pyramid, pair.us2d, pair.spacing, pair.params, preset=unscreened,
+                             similarity=similarity, mask=pair.fan, seed=seed, device=device)
+    rot = float(np.linalg.norm(res.params[:3] - pair.params[:3]))
+    trans = float(np.linalg.norm(res.params[3:] - pair.params[3:]))
+    ok = bool(succeeded(rot, trans))
+    return {"kind": classify_failure(cost_failed, res.similarity_before, ok,
+                                     res.similarity_after),
+            "cost_failed": float(cost_failed), "cost_truth": float(res.similarity_before),
+            "from_truth": {"rot_after": rot, "trans_after": trans, "success": ok,
+                           "similarity_after": float(res.similarity_after),
+                           "seconds": float(res.seconds)}}
 
 
 def _row(name: str, runs: list[dict], note: str = "") -> dict:
@@ -88,7 +150,8 @@ def _row(name: str, runs: list[dict], note: str = "") -> dict:
 def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
                         presets=("fast", "paper"), paper_registrations: int | None = None,
                         seed: int = 0, device="cpu", similarity: str = "ssd",
-                        progress=None) -> tuple[list[dict], dict, list[dict]]:
+                        progress=None, diagnose: bool = False
+                        ) -> tuple[list[dict], dict, list[dict]]:
     """Seed 003 §V-B on the digital abdomen; returns (table rows, settings, per-run records).
 
     ``pairs`` pairs come from ``ceil(pairs / 3)`` phantom anatomies (three probe
@@ -96,13 +159,16 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
     limits the paper preset to that many registrations spread evenly over the
     run (it takes tens of minutes each on a CPU); the fast preset also runs on
     exactly those, so the speed ratio compares the same registrations.
+    ``diagnose``: each failure of the fast preset is registered again from the
+    truth with the screen off (:func:`diagnose_failure`), its diagnosis in
+    the record and the counts in the settings.
     """
     import numpy as np
 
     from fusion import mrf
     from fusion.mrf.pyramid import build_pyramid
     from fusion.phantoms.slice_pairs import make_slice_pairs
-    from fusion.slice_io import SUCCESS
+    from fusion.slice_io import SUCCESS, succeeded
 
     if pairs < 1 or starts < 1:
         raise ValueError(f"benchmark: pairs and starts must be positive, got {pairs}, {starts}")
@@ -167,6 +233,15 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
                     say(f"pair {index} start {s} {preset}: {r['rot_before']:.3f} rad "
                         f"{r['trans_before']:.1f} mm → {r['rot_after']:.4f} rad "
                         f"{r['trans_after']:.2f} mm in {r['seconds']:.2f} s")
+                    if (diagnose and preset == "fast"
+                            and not succeeded(r["rot_after"], r["trans_after"])):
+                        r["diagnosis"] = diagnose_failure(
+                            pyramids[preset], pair, preset, similarity, res.similarity_after,
+                            len(records), device)
+                        d = r["diagnosis"]
+                        say(f"  from the truth, screen off: {d['from_truth']['rot_after']:.4f}"
+                            f" rad {d['from_truth']['trans_after']:.2f} mm; cost failed "
+                            f"{d['cost_failed']:.4f}, truth {d['cost_truth']:.4f}: {d['kind']}")
                 records.append(rec)
             index += 1
     rows = []
@@ -207,6 +282,15 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
         "speedup_paper_over_fast": speed, "simulation_seconds": sim_seconds,
         "volume_pyramid_seconds": pyramid_seconds,
     }
+    if diagnose:
+        kinds = [r["fast"]["diagnosis"]["kind"] for r in records
+                 if "diagnosis" in r.get("fast", {})]
+        settings["diagnosis"] = {
+            "method": "each failure of the fast preset registered again from the truth with "
+                      "the screen off; similarity: the failed pose scores better than the "
+                      "truth at full resolution; search: from the truth it succeeds; levels: "
+                      "from the truth it fails too",
+            "counts": {k: kinds.count(k) for k in DIAGNOSES}}
     return rows, settings, records
 
 
@@ -240,7 +324,8 @@ def _bench(args: argparse.Namespace) -> int:
     rows, settings, records = run_slice_benchmark(
         pairs, starts, size, presets, paper_n if paper_n >= 0 else None, args.seed,
         args.device, args.similarity,
-        progress=None if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True)))
+        progress=None if args.quiet else (lambda t: print(t, file=sys.stderr, flush=True)),
+        diagnose=args.diagnose)
     settings["threads"] = args.threads
     numbers = [{k: v for k, v in r.items() if k != "_numbers"} | r.get("_numbers", {})
                for r in rows]
@@ -250,6 +335,13 @@ def _bench(args: argparse.Namespace) -> int:
     if settings["speedup_paper_over_fast"] is not None:
         print(f"\npaper preset / fast preset time on the same registrations: "
               f"{settings['speedup_paper_over_fast']:.0f}×")
+    if "diagnosis" in settings:
+        counts = settings["diagnosis"]["counts"]
+        print(f"\nfast preset's {sum(counts.values())} failures, each registered again from "
+              "the truth with the screen off: " + ", ".join(f"{counts[k]} {k}"
+                                                              for k in DIAGNOSES)
+              + " (similarity: the failed pose scores better than the truth; search: from "
+              "the truth it succeeds; levels: from the truth it fails too)")
     if out is not None:
         from calib.bench.report import write_benchmark_json
 
@@ -292,6 +384,10 @@ def add_benchmarks(bench: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1)")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda or auto")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--diagnose", action="store_true",
+                   help="register each failure of the fast preset again from the truth with "
+                   "the screen off and say whether the similarity, the search or the "
+                   "pyramid's levels missed")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--out", metavar="DIR", help="folder (or .json file) for the JSON report")
     p.set_defaults(func=_bench)

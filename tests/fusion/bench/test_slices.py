@@ -11,7 +11,7 @@ torch.set_num_threads(1)
 
 def test_bench_quick_runs_on_the_abdomen_phantom(tmp_path, capsys):
     code = main(["bench", "slice-registration", "--quick", "--pairs", "1", "--presets", "fast",
-                 "--quiet", "--out", str(tmp_path)])
+                 "--diagnose", "--quiet", "--out", str(tmp_path)])
     assert code == 0
     out = capsys.readouterr().out
     assert "| fast | 1 |" in out and "seed 003 (paper's figures)" in out
@@ -19,3 +19,10 @@ def test_bench_quick_runs_on_the_abdomen_phantom(tmp_path, capsys):
     rec = doc["settings"]["registrations"][0]
     assert rec["fast"]["rot_before"] > 0 and len(rec["truth"]) == 6
     assert doc["rows"][0]["registrations"] == 1
+    # --diagnose: a diagnosis for each failure of the fast preset, the counts in the settings
+    failed = [r for r in doc["settings"]["registrations"]
+              if not (r["fast"]["rot_after"] <= 0.05 and r["fast"]["trans_after"] <= 5.0)]
+    assert sum(doc["settings"]["diagnosis"]["counts"].values()) == len(failed)
+    assert all(r["fast"]["diagnosis"]["kind"] in ("similarity", "search", "levels")
+               for r in failed)
+    assert "failures, each registered again from the truth" in out

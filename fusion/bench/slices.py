@@ -29,8 +29,12 @@ PAPER_FIGURES = {"registrations": 45, "rotation_before": 0.526, "rotation_after"
                  "translation_before": 13.39, "translation_after": 1.94, "seconds": 120.0}
 
 
-# the kinds of failure --diagnose tells apart (classify_failure)
+# the kinds of failure --diagnose tells apart (classify_failure), and how, for the report
 DIAGNOSES = ("similarity", "search", "levels")
+DIAGNOSIS_METHOD = ("each failure of the fast preset registered again from the truth with the "
+                    "screen off; similarity: a pose outside the success bounds scores better "
+                    "than the truth's basin; search: from the truth it succeeds; levels: from "
+                    "the truth it fails too")
 
 
 # --------------------------------------------------------------------------- benchmark
@@ -285,12 +289,8 @@ def run_slice_benchmark(pairs: int = 15, starts: int = 3, size: str = "paper",
     if diagnose:
         kinds = [r["fast"]["diagnosis"]["kind"] for r in records
                  if "diagnosis" in r.get("fast", {})]
-        settings["diagnosis"] = {
-            "method": "each failure of the fast preset registered again from the truth with "
-                      "the screen off; similarity: the failed pose scores better than the "
-                      "truth at full resolution; search: from the truth it succeeds; levels: "
-                      "from the truth it fails too",
-            "counts": {k: kinds.count(k) for k in DIAGNOSES}}
+        settings["diagnosis"] = {"method": DIAGNOSIS_METHOD,
+                                 "counts": {k: kinds.count(k) for k in DIAGNOSES}}
     return rows, settings, records
 
 
@@ -337,11 +337,9 @@ def _bench(args: argparse.Namespace) -> int:
               f"{settings['speedup_paper_over_fast']:.0f}×")
     if "diagnosis" in settings:
         counts = settings["diagnosis"]["counts"]
-        print(f"\nfast preset's {sum(counts.values())} failures, each registered again from "
-              "the truth with the screen off: " + ", ".join(f"{counts[k]} {k}"
-                                                              for k in DIAGNOSES)
-              + " (similarity: the failed pose scores better than the truth; search: from "
-              "the truth it succeeds; levels: from the truth it fails too)")
+        print(f"\nfast preset's {sum(counts.values())} failures: "
+              + ", ".join(f"{counts[k]} {k}" for k in DIAGNOSES)
+              + f" ({settings['diagnosis']['method']})")
     if out is not None:
         from calib.bench.report import write_benchmark_json
 

@@ -4,6 +4,8 @@ import json
 
 import torch
 
+from fusion.bench.slices import DIAGNOSES
+from fusion.slice_io import succeeded
 from planning.cli import main
 
 torch.set_num_threads(1)
@@ -21,8 +23,7 @@ def test_bench_quick_runs_on_the_abdomen_phantom(tmp_path, capsys):
     assert doc["rows"][0]["registrations"] == 1
     # --diagnose: a diagnosis for each failure of the fast preset, the counts in the settings
     failed = [r for r in doc["settings"]["registrations"]
-              if not (r["fast"]["rot_after"] <= 0.05 and r["fast"]["trans_after"] <= 5.0)]
+              if not succeeded(r["fast"]["rot_after"], r["fast"]["trans_after"])]
     assert sum(doc["settings"]["diagnosis"]["counts"].values()) == len(failed)
-    assert all(r["fast"]["diagnosis"]["kind"] in ("similarity", "search", "levels")
-               for r in failed)
-    assert "failures, each registered again from the truth" in out
+    assert all(r["fast"]["diagnosis"]["kind"] in DIAGNOSES for r in failed)
+    assert "failures: " in out and "registered again from the truth" in out
